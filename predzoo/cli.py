@@ -1,0 +1,53 @@
+"""The ``predzoo`` command line: one sub-command a module under :mod:`predzoo.commands`."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from rich.console import Console
+
+from predzoo import __version__
+from predzoo.errors import PredzooError
+
+#: sub-command modules; each defines ``add_parser(subparsers)`` which sets ``func`` on its parser.
+COMMAND_MODULES = ("predzoo.commands.data", "predzoo.commands.plugins")
+
+err_console = Console(stderr=True)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="predzoo", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"predzoo {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name == name:  # a command not written yet
+                continue
+            raise
+        module.add_parser(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except PredzooError as exc:
+        err_console.print(f"[bold red]error:[/] {exc}")
+        return 1
+    except KeyboardInterrupt:
+        err_console.print("[yellow]interrupted[/]; finished work is kept, rerun to resume")
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

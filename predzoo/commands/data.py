@@ -1,0 +1,111 @@
+"""``predzoo data``: write datasets (``fixture``, ``synth``) and prepare caches (``prepare``)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+from predzoo.config import SceneConfig
+from predzoo.data.nuscenes_adapter import SPLITS
+
+console = Console()
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    data = sub.add_parser("data", help="write datasets and prepare caches")
+    dsub = data.add_subparsers(dest="data_command", metavar="ACTION")
+    data.set_defaults(func=lambda args: data.print_help() or 2)
+
+    prep = dsub.add_parser("prepare", help="build the sample cache of one split (one pass, resumable)")
+    prep.add_argument("--dataroot", required=True, type=Path, help="nuScenes-format dataroot")
+    prep.add_argument("--version", default="v1.0-trainval", help="table folder under the dataroot")
+    prep.add_argument("--split", required=True, choices=SPLITS, help="prediction-challenge split")
+    prep.add_argument("--out", required=True, type=Path, help="cache folder")
+    prep.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    prep.add_argument("--shard-size", type=int, default=2048, help="samples per shard file")
+    prep.add_argument("--limit", type=int, default=None, help="only the first N targets (smoke tests)")
+    prep.add_argument("--config", type=Path, default=None, help="JSON file of SceneConfig overrides")
+    prep.set_defaults(func=run_prepare)
+
+    fix = dsub.add_parser("fixture", help="write the small test dataroot with a known junction geometry")
+    fix.add_argument("--out", required=True, type=Path)
+    fix.set_defaults(func=run_fixture)
+
+    synth = dsub.add_parser("synth", help="simulate the SUMO-town default dataset (nuScenes format)")
+    synth.add_argument("--out", required=True, type=Path)
+    synth.add_argument("--preset", default="quick", help="quick (first run, CI) or full")
+    synth.add_argument("--seed", type=int, default=0)
+    synth.set_defaults(func=run_synth)
+
+
+def progress_bar() -> Progress:
+    """The rich progress bar every long predzoo job shows."""
+    return Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=console,
+        transient=False,
+    )
+
+
+def run_prepare(args: argparse.Namespace) -> int:
+    from predzoo.data.cache import prepare
+
+    config = SceneConfig()
+    if args.config:
+        config = SceneConfig.from_dict(json.loads(args.config.read_text()))
+    with progress_bar() as bar:
+        task = bar.add_task(f"prepare {args.split}", total=None)
+        summary = prepare(
+            args.dataroot,
+            args.version,
+            args.split,
+            args.out,
+            config=config,
+            workers=args.workers,
+            shard_size=args.shard_size,
+            limit=args.limit,
+            progress=lambda done, total: bar.update(task, completed=done, total=total),
+        )
+    table = Table(title=f"cache {summary.out}", show_header=False)
+    table.add_row("samples written", f"{summary.written:,}")
+    for reason, count in sorted(summary.skipped.items()):
+        table.add_row(f"skipped: {reason}", f"{count:,}")
+    for note, count in sorted(summary.notes.items()):
+        table.add_row(f"note: {note}", f"{count:,}")
+    table.add_row("shards built / reused", f"{summary.shards_built} / {summary.shards_reused}")
+    table.add_row("time", f"{summary.seconds:.1f} s")
+    table.add_row("bytes per sample", f"{summary.bytes_per_sample / 1024:.1f} KiB")
+    console.print(table)
+    return 0
+
+
+def run_fixture(args: argparse.Namespace) -> int:
+    from predzoo.data.fixture import write_fixture
+
+    path = write_fixture(args.out)
+    console.print(f"fixture dataroot written: {path}")
+    return 0
+
+
+def run_synth(args: argparse.Namespace) -> int:
+    from predzoo.data.sumo_town import synthesize
+
+    with progress_bar() as bar:
+        task = bar.add_task(f"SUMO-town {args.preset}", total=1.0)
+        root = synthesize(
+            args.out,
+            preset=args.preset,
+            seed=args.seed,
+            progress=lambda stage, frac: bar.update(task, completed=frac, description=f"SUMO-town: {stage}"),
+        )
+    console.print(f"SUMO-town dataroot: {root}")
+    return 0

@@ -1,0 +1,87 @@
+"""One config object for everything that shapes a scene sample.
+
+Every threshold and extent used by the adapter and the cache lives here with the PGP paper's default,
+so that a cache can be keyed by :meth:`SceneConfig.digest` and rebuilt when any of them changes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+#: bump when the meaning of a cached field changes, so old caches rebuild.
+SCHEMA_VERSION = 1
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """Horizons, extents and graph thresholds (paper §3 and appendix A)."""
+
+    past_seconds: float = 2.0
+    future_seconds: float = 6.0
+    frequency_hz: float = 2.0
+    #: map extent in the agent frame, metres: (x_min, x_max, y_min, y_max); +y is the target's heading.
+    extent: tuple[float, float, float, float] = (-50.0, 50.0, -20.0, 80.0)
+    #: spacing of lane-centerline poses, metres.
+    pose_spacing: float = 1.0
+    #: a lane node holds at most this many poses (20 poses at 1 m = 20 m snippets).
+    node_max_poses: int = 20
+    #: proximal edges: nodes closer than this (metres) whose directions differ by less than the yaw threshold.
+    proximal_dist: float = 4.0
+    proximal_yaw: float = math.pi / 4
+    #: agent-node attention is restricted to agents whose current position is this close to a node's poses.
+    agent_node_dist: float = 10.0
+    #: ground-truth traversal: a future pose is assigned to the nearest node pose whose yaw agrees
+    #: within this threshold and lies within ``traversal_max_dist`` metres.
+    traversal_yaw: float = math.pi / 4
+    traversal_max_dist: float = 5.0
+    #: candidate start nodes: nodes with a pose this close to the target, heading within ``start_yaw``.
+    start_dist: float = 3.0
+    start_yaw: float = math.pi / 4
+    #: the devkit returns NaN motion states when consecutive annotations are further apart than this.
+    max_time_diff: float = 1.5
+    #: category prefixes kept as surrounding agents.
+    vehicle_prefix: str = "vehicle"
+    pedestrian_prefix: str = "human.pedestrian"
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def past_steps(self) -> int:
+        """History length including the present state (5 at 2 s / 2 Hz)."""
+        return round(self.past_seconds * self.frequency_hz) + 1
+
+    @property
+    def future_steps(self) -> int:
+        """Number of future points (12 at 6 s / 2 Hz)."""
+        return round(self.future_seconds * self.frequency_hz)
+
+    @property
+    def extent_radius(self) -> float:
+        """Radius of a circle around the target that holds the whole extent."""
+        x0, x1, y0, y1 = self.extent
+        return math.hypot(max(abs(x0), abs(x1)), max(abs(y0), abs(y1)))
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> SceneConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(
+                f"unknown SceneConfig key(s): {', '.join(unknown)}; known: {', '.join(sorted(known))}"
+            )
+        data = dict(data)
+        if "extent" in data:
+            data["extent"] = tuple(float(v) for v in data["extent"])
+        return cls(**data)
+
+    def digest(self) -> str:
+        """A short hash of every field and the schema version; the cache's key."""
+        payload = json.dumps({"schema": SCHEMA_VERSION, **self.to_dict()}, sort_keys=True)
+        return hashlib.sha256(payload.encode()).hexdigest()[:16]

@@ -1,0 +1,159 @@
+"""The per-map lane graph: every lane cut into nodes once, so that a sample only crops and transforms.
+
+Built once per map from the devkit's ``NuScenesMap`` (arcline discretisation, connectivity, stop lines,
+crosswalks). Each lane and lane connector is resampled at uniform spacing ≤ ``pose_spacing`` along its
+arc length and split into the fewest equal nodes of at most ``node_max_poses`` poses. Successor edges
+follow the lane and its ``connectivity``; proximal edges join nodes with a pair of poses closer than
+``proximal_dist`` whose yaws differ by less than ``proximal_yaw`` and that are not successors either way.
+Flags come from vectorised shapely 2 predicates, neighbours from a KD-tree: no per-pose Python loop.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+from nuscenes.map_expansion.arcline_path_utils import discretize_lane
+from nuscenes.map_expansion.map_api import NuScenesMap
+from scipy.spatial import cKDTree
+
+from predzoo.config import SceneConfig
+
+
+def wrap_angle(a: np.ndarray) -> np.ndarray:
+    """Wrap radians to (−π, π]."""
+    return np.pi - np.mod(np.pi - a, 2 * np.pi)
+
+
+def resample_polyline(poses: np.ndarray, spacing: float) -> np.ndarray:
+    """Resample (P, 3) poses (x, y, yaw) at uniform arc-length spacing ≤ ``spacing``, keeping both ends."""
+    xy = poses[:, :2]
+    seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    keep = np.concatenate([[True], seg > 1e-6])  # the devkit repeats the joint of consecutive arcline pieces
+    xy, yaw = xy[keep], np.unwrap(poses[keep, 2])
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    length = arc[-1]
+    n = max(2, math.ceil(length / spacing - 1e-9) + 1) if length > 0 else 1
+    s = np.linspace(0.0, length, n)
+    out = np.empty((n, 3))
+    out[:, 0] = np.interp(s, arc, xy[:, 0])
+    out[:, 1] = np.interp(s, arc, xy[:, 1])
+    out[:, 2] = wrap_angle(np.interp(s, arc, yaw))
+    return out
+
+
+def _union(polygons: list[shapely.Geometry]) -> shapely.Geometry:
+    geom = shapely.union_all(polygons) if polygons else shapely.Polygon()
+    shapely.prepare(geom)
+    return geom
+
+
+@dataclass
+class MapLaneGraph:
+    """All nodes of one map in the global frame, with their edges and a spatial index.
+
+    ``poses`` (P, 5): x, y, yaw, on-stop-line, on-crosswalk; node ``i`` holds
+    ``poses[offsets[i]:offsets[i + 1]]``. ``succ`` and ``prox`` are (E, 2) global node index pairs
+    (``prox`` lists both directions); ``lane_of_node`` indexes ``lane_tokens``.
+    """
+
+    map_name: str
+    poses: np.ndarray
+    offsets: np.ndarray
+    lane_of_node: np.ndarray
+    lane_tokens: list[str]
+    succ: np.ndarray
+    prox: np.ndarray
+    node_boxes: shapely.STRtree
+
+    @property
+    def num_nodes(self) -> int:
+        return int(self.offsets.shape[0] - 1)
+
+    @classmethod
+    def build(cls, nusc_map: NuScenesMap, config: SceneConfig) -> MapLaneGraph:
+        """Discretise, split, connect and flag every lane and lane connector of ``nusc_map``."""
+        records = list(nusc_map.lane) + list(nusc_map.lane_connector)
+        lane_tokens = [r["token"] for r in records if nusc_map.arcline_path_3.get(r["token"])]
+        lane_index = {t: i for i, t in enumerate(lane_tokens)}
+
+        chunks: list[np.ndarray] = []
+        lane_of_node: list[int] = []
+        first_node: list[int] = []
+        last_node: list[int] = []
+        for li, token in enumerate(lane_tokens):
+            raw = np.asarray(discretize_lane(nusc_map.arcline_path_3[token], config.pose_spacing), np.float64)
+            poses = resample_polyline(raw, config.pose_spacing)
+            pieces = math.ceil(poses.shape[0] / config.node_max_poses)
+            first_node.append(len(chunks))
+            for piece in np.array_split(poses, pieces):
+                chunks.append(piece)
+                lane_of_node.append(li)
+            last_node.append(len(chunks) - 1)
+
+        n = len(chunks)
+        lengths = np.array([c.shape[0] for c in chunks], np.int64)
+        offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+        xyyaw = np.concatenate(chunks) if chunks else np.zeros((0, 3))
+        node_of_pose = np.repeat(np.arange(n), lengths)
+
+        # successor edges: along each lane, then from a lane's last node to each outgoing lane's first node
+        lane_arr = np.asarray(lane_of_node, np.int64)
+        same_lane = np.flatnonzero(lane_arr[:-1] == lane_arr[1:]) if n > 1 else np.zeros(0, np.int64)
+        succ = [np.stack([same_lane, same_lane + 1], axis=1)]
+        for li, token in enumerate(lane_tokens):
+            outgoing = nusc_map.connectivity.get(token, {}).get("outgoing", [])
+            targets = [first_node[lane_index[o]] for o in outgoing if o in lane_index]
+            if targets:
+                succ.append(np.array([[last_node[li], t] for t in targets], np.int64))
+        succ_edges = np.unique(np.concatenate(succ).reshape(-1, 2), axis=0)
+
+        prox_edges = _proximal_edges(xyyaw, node_of_pose, succ_edges, n, config)
+
+        flags = np.zeros((xyyaw.shape[0], 2))
+        for col, layer in ((0, "stop_line"), (1, "ped_crossing")):
+            polys = [nusc_map.extract_polygon(r["polygon_token"]) for r in getattr(nusc_map, layer)]
+            if polys:
+                flags[:, col] = shapely.contains_xy(_union(polys), xyyaw[:, 0], xyyaw[:, 1])
+
+        mins = np.minimum.reduceat(xyyaw[:, :2], offsets[:-1], axis=0) if n else np.zeros((0, 2))
+        maxs = np.maximum.reduceat(xyyaw[:, :2], offsets[:-1], axis=0) if n else np.zeros((0, 2))
+        boxes = shapely.box(mins[:, 0], mins[:, 1], maxs[:, 0], maxs[:, 1])
+        return cls(
+            map_name=nusc_map.map_name,
+            poses=np.concatenate([xyyaw, flags], axis=1),
+            offsets=offsets,
+            lane_of_node=lane_arr,
+            lane_tokens=lane_tokens,
+            succ=succ_edges,
+            prox=prox_edges,
+            node_boxes=shapely.STRtree(boxes),
+        )
+
+    def nodes_near(self, polygon: shapely.Geometry) -> np.ndarray:
+        """Sorted indices of nodes whose bounding box intersects ``polygon`` (global frame)."""
+        return np.sort(self.node_boxes.query(polygon, predicate="intersects"))
+
+
+def _proximal_edges(
+    xyyaw: np.ndarray, node_of_pose: np.ndarray, succ: np.ndarray, n: int, config: SceneConfig
+) -> np.ndarray:
+    """Node pairs with some pose pair within ``proximal_dist`` and ``proximal_yaw``, minus successors."""
+    if xyyaw.shape[0] < 2:
+        return np.zeros((0, 2), np.int64)
+    pairs = cKDTree(xyyaw[:, :2]).query_pairs(config.proximal_dist, output_type="ndarray")
+    if pairs.size == 0:
+        return np.zeros((0, 2), np.int64)
+    dyaw = np.abs(wrap_angle(xyyaw[pairs[:, 0], 2] - xyyaw[pairs[:, 1], 2]))
+    pairs = pairs[dyaw < config.proximal_yaw]
+    u, v = node_of_pose[pairs[:, 0]], node_of_pose[pairs[:, 1]]
+    keep = u != v
+    nodes = np.unique(np.stack([np.minimum(u, v), np.maximum(u, v)], axis=1)[keep], axis=0)
+    if succ.size:
+        key = nodes[:, 0] * n + nodes[:, 1]
+        succ_key = np.concatenate([succ[:, 0] * n + succ[:, 1], succ[:, 1] * n + succ[:, 0]])
+        nodes = nodes[~np.isin(key, succ_key)]
+    both = np.concatenate([nodes, nodes[:, ::-1]])
+    return both[np.lexsort((both[:, 1], both[:, 0]))].astype(np.int64)

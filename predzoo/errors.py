@@ -1,0 +1,19 @@
+"""Exceptions that the CLI reports as one clear line instead of a traceback."""
+
+from __future__ import annotations
+
+
+class PredzooError(Exception):
+    """Base class: a problem with the user's input or environment, stated in words."""
+
+
+class DatarootError(PredzooError):
+    """The dataroot, a table, a map file or a split is missing or malformed."""
+
+
+class CacheError(PredzooError):
+    """A cache file is corrupt or was written with another config."""
+
+
+class PluginError(PredzooError):
+    """An unknown plugin name, a plugin that fails to import, or a broken preset."""

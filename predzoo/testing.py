@@ -1,0 +1,123 @@
+"""Synthetic but consistent scene samples, for plugin authors' tests and model benchmarks.
+
+They obey every invariant of :class:`~predzoo.schema.SceneSample` (``validate()`` passes) without
+needing a dataroot: a small lane tree ahead of the target, agents near it, a future along one branch.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from predzoo.schema import END, SceneSample
+
+
+def random_scene_sample(
+    rng: np.random.Generator,
+    num_agents: int = 6,
+    depth: int = 3,
+    branching: int = 2,
+    past_steps: int = 5,
+    future_steps: int = 12,
+    node_poses: int = 20,
+) -> SceneSample:
+    """A lane tree of ``depth`` levels (each node fans out into ``branching`` children) starting at the
+    target, with a parallel neighbour of the root joined by proximal edges, and a future that follows
+    one random root-to-leaf path."""
+    lengths: list[int] = []
+    poses: list[np.ndarray] = []
+    succ: list[tuple[int, int]] = []
+
+    def add_node(start: np.ndarray, yaw: float) -> int:
+        k = int(rng.integers(node_poses // 2, node_poses + 1))
+        s = np.arange(k, dtype=np.float64)
+        xy = start + np.stack([np.cos(yaw) * s, np.sin(yaw) * s], axis=1)
+        feats = np.zeros((k, 5), np.float32)
+        feats[:, :2] = xy
+        feats[:, 2] = yaw
+        feats[:, 3] = (rng.random() < 0.2) * (s >= k - 2)
+        feats[:, 4] = (rng.random() < 0.2) * (s < 3)
+        poses.append(feats)
+        lengths.append(k)
+        return len(lengths) - 1
+
+    root = add_node(np.array([0.0, -2.0]), np.pi / 2)
+    frontier = [(root, np.pi / 2)]
+    leaves_paths: list[list[int]] = []
+    paths = {root: [root]}
+    for _level in range(depth - 1):
+        nxt = []
+        for node, yaw in frontier:
+            end = poses[node][-1, :2].astype(np.float64)
+            for _ in range(branching):
+                child_yaw = yaw + rng.uniform(-0.6, 0.6)
+                child = add_node(end + np.array([np.cos(child_yaw), np.sin(child_yaw)]), child_yaw)
+                succ.append((node, child))
+                paths[child] = [*paths[node], child]
+                nxt.append((child, child_yaw))
+        frontier = nxt
+    leaves_paths = [paths[n] for n, _ in frontier]
+    neighbour = add_node(np.array([-3.5, -2.0]), np.pi / 2)
+    prox = [(root, neighbour), (neighbour, root)]
+
+    node_poses_arr = np.concatenate(poses).astype(np.float32)
+    route = leaves_paths[int(rng.integers(len(leaves_paths)))]
+    route_xy = np.concatenate([poses[i][:, :2] for i in route]).astype(np.float64)
+    speed = rng.uniform(2.0, 10.0)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(route_xy, axis=0), axis=1))])
+    at = np.clip(speed * 0.5 * np.arange(1, future_steps + 1) + 2.0, 0, arc[-1])
+    future = np.stack([np.interp(at, arc, route_xy[:, 0]), np.interp(at, arc, route_xy[:, 1])], 1)
+
+    hist = np.zeros((past_steps, 5), np.float32)
+    hist[:, 1] = -speed * 0.5 * np.arange(past_steps - 1, -1, -1)
+    hist[:, 2] = speed
+    hist_mask = np.ones(past_steps, bool)
+
+    agent_hist = np.zeros((num_agents, past_steps, 6), np.float32)
+    agent_hist[:, :, :2] = rng.uniform(-15, 30, (num_agents, 1, 2)) + rng.normal(
+        0, 0.5, (num_agents, past_steps, 2)
+    )
+    agent_hist[:, :, 2] = rng.uniform(0, 8, (num_agents, 1))
+    agent_hist[:, :, 5] = (rng.random((num_agents, 1)) < 0.3).astype(np.float32)
+    agent_mask = np.ones((num_agents, past_steps), bool)
+    if num_agents:
+        agent_mask[0, : int(rng.integers(0, past_steps))] = False
+        agent_hist[~agent_mask] = 0.0
+
+    offsets = np.concatenate([[0], np.cumsum(lengths)])
+    node_xy = node_poses_arr[:, :2]
+    pairs = []
+    for a in range(num_agents):
+        d = np.linalg.norm(node_xy - agent_hist[a, -1, :2], axis=1)
+        per_node = np.minimum.reduceat(d, offsets[:-1])
+        pairs.extend((int(k), a) for k in np.flatnonzero(per_node <= 10.0))
+
+    gt_edges = [(u, v) for u, v in succ if u in route and v in route]
+    gt_edges.append((route[-1], END))
+    return SceneSample(
+        instance_token=f"inst{rng.integers(1 << 30):08x}",
+        sample_token=f"samp{rng.integers(1 << 30):08x}",
+        map_name="boston-seaport",
+        origin=np.array([500.0, 500.0, np.pi / 2]),
+        target_hist=hist,
+        target_hist_mask=hist_mask,
+        agent_hist=agent_hist,
+        agent_hist_mask=agent_mask,
+        node_poses=node_poses_arr,
+        node_lengths=np.asarray(lengths, np.int64),
+        succ_edges=np.asarray(succ, np.int64).reshape(-1, 2),
+        prox_edges=np.asarray(prox, np.int64).reshape(-1, 2),
+        agent_node_pairs=np.asarray(pairs, np.int64).reshape(-1, 2),
+        start_nodes=np.asarray([root], np.int64),
+        target_future=future.astype(np.float32),
+        gt_node_seq=np.asarray(route, np.int64),
+        gt_edges=np.asarray(gt_edges, np.int64).reshape(-1, 2),
+    )
+
+
+def random_batch_samples(seed: int, size: int, **kwargs) -> list[SceneSample]:
+    """``size`` independent samples from one seed."""
+    rng = np.random.default_rng(seed)
+    return [random_scene_sample(rng, **kwargs) for _ in range(size)]
+
+
+__all__ = ["random_batch_samples", "random_scene_sample"]
