@@ -1,7 +1,44 @@
-"""predzoo: a plug-in zoo of lane-graph trajectory predictors (PGP and its ablations)."""
+"""predzoo: a plug-in zoo of lane-graph trajectory predictors (PGP and its ablations).
 
-from predzoo.config import SceneConfig
-from predzoo.schema import SceneSample
+Plugins import everything they need from here: ``hookimpl`` and the base types they subclass or return.
+The names are resolved on first use, so ``import predzoo`` (and the data tools) stay light and do not
+import torch until a model type is asked for.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
 
 __version__ = "0.1.0"
-__all__ = ["SceneConfig", "SceneSample", "__version__"]
+
+#: public name → module that defines it
+_EXPORTS = {
+    "SceneConfig": "predzoo.config",
+    "SceneSample": "predzoo.schema",
+    "DatasetAdapter": "predzoo.data.adapter",
+    "hookimpl": "predzoo.hookspecs",
+    "Decoder": "predzoo.model",
+    "EncoderDims": "predzoo.model",
+    "EncoderOutput": "predzoo.model",
+    "GraphLayer": "predzoo.model",
+    "NoConfig": "predzoo.model",
+    "Prediction": "predzoo.model",
+    "Predictor": "predzoo.model",
+    "Targets": "predzoo.model",
+    "LeaderboardRow": "predzoo.presets",
+}
+__all__ = sorted([*_EXPORTS, "__version__"])
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'predzoo' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return __all__

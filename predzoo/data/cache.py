@@ -216,7 +216,9 @@ def _run_shards(shards: list[list[str]], workers: int) -> Iterator[tuple[int, li
             return
         ctx = mp.get_context("fork")
         with ctx.Pool(workers) as pool:
-            for i, res in zip((c[0] for c in chunks), pool.imap(_build_chunk, [c[1] for c in chunks]), strict=True):
+            for i, res in zip(
+                (c[0] for c in chunks), pool.imap(_build_chunk, [c[1] for c in chunks]), strict=True
+            ):
                 yield i, res
 
     for i, res in results_iter():
