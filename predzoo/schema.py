@@ -18,8 +18,9 @@ sample_token        str             devkit sample token (the present)
 map_name            str             nuScenes location of the sample's log
 origin              (3,) float64    target pose in the global frame: x, y (m), yaw (rad, CCW from +x)
 target_hist         (T, 5) f32      oldest → now; columns x, y, speed (m/s), acceleration (m/s²),
-                                    yaw rate (rad/s). NaN motion states are stored as 0 …
-target_hist_mask    (T,) bool       … and marked False here; also False for steps before the track began
+                                    yaw rate (rad/s). Motion states the devkit gives as NaN (no previous
+                                    annotation, or one older than ``max_time_diff``) are stored as 0
+target_hist_mask    (T,) bool       True where the target has an annotation at that step
 agent_hist          (A, T, 6) f32   the same five columns plus a pedestrian flag (1.0 pedestrian, 0.0 vehicle)
 agent_hist_mask     (A, T) bool     True where the agent has an annotation at that step
 node_poses          (P, 5) f32      lane poses, node after node: x, y, yaw, on-stop-line, on-crosswalk (0/1)

@@ -99,6 +99,8 @@ def test_history_and_motion_states_match_the_devkit(adapter):
     instance, sample_tok = token("left_turner", fx.LEFT_TURN_FRAME).split("_")
     sample, _ = adapter.build(f"{instance}_{sample_tok}")
     past = helper.get_past_for_agent(instance, sample_tok, 2.0, in_agent_frame=True)
+    future = helper.get_future_for_agent(instance, sample_tok, 6.0, in_agent_frame=True)
+    np.testing.assert_allclose(sample.target_future, future, atol=1e-4)
     np.testing.assert_allclose(sample.target_hist[:-1, :2][::-1], past, atol=1e-4)
     for step, ann in enumerate(
         helper.get_past_for_agent(instance, sample_tok, 2.0, False, just_xy=False)[::-1]

@@ -4,8 +4,11 @@
 Python. Preparation asks tens of thousands of them per split, so the same quantities are computed here
 once, vectorised over all annotations, with the devkit's exact definitions (``prediction/helper.py``):
 speed and yaw rate from the previous annotation, acceleration from the previous speed, NaN when there is
-no previous annotation or it is more than ``max_time_diff`` seconds old. A test checks them against the
-helper.
+no previous annotation or it is more than ``max_time_diff`` seconds old; and a target's future by the
+helper's ``_iterate`` rule. Tests check both against the helper.
+
+Lookups are numpy arrays (sorted keys, row ranges), not dicts of Python strings, so that the devkit's
+tables can be released after indexing and forked workers share these pages without copying them.
 """
 
 from __future__ import annotations
@@ -16,6 +19,8 @@ import numpy as np
 from nuscenes.nuscenes import NuScenes
 
 UNKNOWN, VEHICLE, PEDESTRIAN = 0, 1, 2
+#: the devkit's slack on a time window (``nuscenes.prediction.helper.BUFFER``), seconds
+BUFFER = 0.15
 
 
 def quaternion_yaw_array(q: np.ndarray) -> np.ndarray:
@@ -38,13 +43,18 @@ class AnnotationIndex:
     yaw: np.ndarray  # (M,) float64
     time: np.ndarray  # (M,) float64 seconds
     prev: np.ndarray  # (M,) int64, −1 where there is none
+    next: np.ndarray  # (M,) int64, −1 where there is none
     category: np.ndarray  # (M,) int8: UNKNOWN, VEHICLE, PEDESTRIAN
     speed: np.ndarray  # (M,) float64, NaN as the devkit
     accel: np.ndarray
     yaw_rate: np.ndarray
-    by_sample: dict[str, np.ndarray]  # sample token → annotation rows
-    by_key: dict[tuple[str, str], int]  # (instance, sample) → row
-    map_of_sample: dict[str, str]  # sample token → map name (log location)
+    keys: np.ndarray  # (M,) bytes "instance_sample", sorted
+    key_rows: np.ndarray  # (M,) row of each sorted key
+    samples: np.ndarray  # (S,) bytes sample tokens, sorted
+    sample_rows: np.ndarray  # (S + 1,) ranges into ``rows_by_sample``
+    rows_by_sample: np.ndarray  # (M,) annotation rows grouped by sample
+    sample_maps: np.ndarray  # (S,) index into ``map_names`` of each sorted sample
+    map_names: list[str]
 
     @classmethod
     def build(
@@ -62,6 +72,7 @@ class AnnotationIndex:
         quat = np.array([a["rotation"] for a in anns], np.float64).reshape(m, 4)
         time = np.array([sample_time[a["sample_token"]] for a in anns], np.float64)
         prev = np.array([row.get(a["prev"], -1) for a in anns], np.int64)
+        nxt = np.array([row.get(a["next"], -1) for a in anns], np.int64)
         names = [a["category_name"] for a in anns]
         category = np.array(
             [
@@ -85,26 +96,70 @@ class AnnotationIndex:
             yaw_rate = np.where(ok, angle_diff_array(yaw, yaw[p]) / dt, np.nan)
             accel = np.where(ok, (speed - speed[p]) / dt, np.nan)
 
-        by_sample: dict[str, list[int]] = {}
-        by_key: dict[tuple[str, str], int] = {}
-        for i, a in enumerate(anns):
-            by_sample.setdefault(a["sample_token"], []).append(i)
-            by_key[(a["instance_token"], a["sample_token"])] = i
+        keys = np.array([f"{a['instance_token']}_{a['sample_token']}" for a in anns], dtype=np.bytes_)
+        key_order = np.argsort(keys, kind="stable")
+        ann_samples = np.array([a["sample_token"] for a in anns], dtype=np.bytes_)
+        samples = np.array(sorted(s["token"] for s in nusc.sample), dtype=np.bytes_)
+        sample_of_row = np.searchsorted(samples, ann_samples)
+        rows_by_sample = np.argsort(sample_of_row, kind="stable")
+        sample_rows = np.searchsorted(sample_of_row[rows_by_sample], np.arange(samples.size + 1))
         scene_map = {sc["token"]: nusc.get("log", sc["log_token"])["location"] for sc in nusc.scene}
-        map_of_sample = {s["token"]: scene_map[s["scene_token"]] for s in nusc.sample}
+        map_names = sorted(set(scene_map.values()))
+        map_of = {s["token"]: map_names.index(scene_map[s["scene_token"]]) for s in nusc.sample}
+        sample_maps = np.array([map_of[t.decode()] for t in samples], np.int64)
         return cls(
             xy=xy,
             yaw=yaw,
             time=time,
             prev=prev,
+            next=nxt,
             category=category,
             speed=speed,
             accel=accel,
             yaw_rate=yaw_rate,
-            by_sample={k: np.asarray(v, np.int64) for k, v in by_sample.items()},
-            by_key=by_key,
-            map_of_sample=map_of_sample,
+            keys=keys[key_order],
+            key_rows=key_order.astype(np.int64),
+            samples=samples,
+            sample_rows=sample_rows.astype(np.int64),
+            rows_by_sample=rows_by_sample.astype(np.int64),
+            sample_maps=sample_maps,
+            map_names=map_names,
         )
+
+    def row_of(self, instance: str, sample: str) -> int | None:
+        """The annotation row of an (instance, sample) pair, or None."""
+        key = f"{instance}_{sample}".encode()
+        i = int(np.searchsorted(self.keys, key))
+        return int(self.key_rows[i]) if i < self.keys.size and self.keys[i] == key else None
+
+    def _sample_index(self, sample: str) -> int | None:
+        key = sample.encode()
+        i = int(np.searchsorted(self.samples, key))
+        return i if i < self.samples.size and self.samples[i] == key else None
+
+    def rows_of_sample(self, sample: str) -> np.ndarray:
+        """Annotation rows of every agent annotated in ``sample``."""
+        i = self._sample_index(sample)
+        if i is None:
+            return np.zeros(0, np.int64)
+        return self.rows_by_sample[self.sample_rows[i] : self.sample_rows[i + 1]]
+
+    def map_of_sample(self, sample: str) -> str | None:
+        """The map (log location) of a sample, or None for an unknown sample."""
+        i = self._sample_index(sample)
+        return None if i is None else self.map_names[self.sample_maps[i]]
+
+    def future_rows(self, row: int, seconds: float, frequency_hz: float = 2.0) -> np.ndarray:
+        """The rows after ``row`` within ``seconds``, by the devkit's ``_iterate`` rule (at most
+        ``frequency_hz · seconds`` annotations, each less than ``seconds + BUFFER`` after the start)."""
+        out: list[int] = []
+        start, cur = self.time[row], row
+        while len(out) < int(frequency_hz * seconds):
+            cur = int(self.next[cur])
+            if cur < 0 or self.time[cur] - start >= seconds + BUFFER:
+                break
+            out.append(cur)
+        return np.asarray(out, np.int64)
 
     def history_rows(self, rows: np.ndarray, steps: int, frequency_hz: float) -> np.ndarray:
         """(len(rows), steps) annotation rows of each track's past, oldest first, −1 where missing.

@@ -110,6 +110,7 @@ def prepare(
     config = config or SceneConfig()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    owns_adapter = adapter is None
     adapter = adapter or NuScenesAdapter(dataroot, version, config)
     tokens = adapter.split_tokens(split)
     if limit is not None:
@@ -156,6 +157,8 @@ def prepare(
     if todo:
         for map_name in adapter.maps_of([t for i in todo for t in shards[i]]):
             adapter.lane_graph(map_name)  # build before forking so every worker shares it
+        if workers > 1 and owns_adapter:
+            adapter.release_tables()  # the index holds what samples need; forked workers stay small
         _WORKER_ADAPTER = adapter
         try:
             for i, results in _run_shards([shards[i] for i in todo], workers):

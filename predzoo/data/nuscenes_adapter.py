@@ -1,14 +1,17 @@
 """Read a nuScenes-format dataroot through the devkit and build one :class:`SceneSample` per target.
 
 The devkit does the reading: ``NuScenes`` loads the tables, ``get_prediction_challenge_split`` names
-the targets, ``PredictHelper`` gives each target's future in its own frame, ``NuScenesMap`` gives the
-lanes. What is expensive is done once: the lane graph per map (:class:`MapLaneGraph`) and the motion
-states of every annotation (:class:`AnnotationIndex`). A sample then only crops and transforms arrays.
+the targets, ``NuScenesMap`` gives the lanes. What is expensive is done once: the lane graph per map
+(:class:`MapLaneGraph`) and the poses, links and motion states of every annotation
+(:class:`AnnotationIndex`, which follows ``PredictHelper``'s definitions and is tested against it). A
+sample then only crops and transforms arrays, and the devkit's tables — gigabytes for a nuScenes-sized
+dataroot — can be released before worker processes fork (:meth:`NuScenesAdapter.release_tables`).
 """
 
 from __future__ import annotations
 
 import contextlib
+import gc
 import io
 import json
 import math
@@ -85,7 +88,7 @@ class NuScenesAdapter:
                 self.nusc = NuScenes(version=version, dataroot=str(self.dataroot), verbose=False)
         except (KeyError, json.JSONDecodeError, AssertionError) as exc:
             raise DatarootError(f"the devkit could not load {self.dataroot / version}: {exc!r}") from exc
-        self.helper = PredictHelper(self.nusc)
+        self.helper: PredictHelper | None = PredictHelper(self.nusc)
         self.index = AnnotationIndex.build(
             self.nusc, self.config.max_time_diff, self.config.vehicle_prefix, self.config.pedestrian_prefix
         )
@@ -113,7 +116,14 @@ class NuScenesAdapter:
 
     def maps_of(self, tokens: list[str]) -> list[str]:
         """The distinct maps the tokens' samples lie on, sorted."""
-        return sorted({self.index.map_of_sample.get(t.split("_")[1], "") for t in tokens} - {""})
+        found = {self.index.map_of_sample(t.rpartition("_")[2]) for t in tokens}
+        return sorted(m for m in found if m)
+
+    def release_tables(self) -> None:
+        """Drop the devkit's tables (the index holds all that samples need) to free their memory."""
+        self.nusc = None
+        self.helper = None
+        gc.collect()
 
     # -- one sample ----------------------------------------------------------------------------------
     def build(self, token: str) -> tuple[SceneSample, Counter]:
@@ -128,25 +138,24 @@ class NuScenesAdapter:
             instance, sample = token.split("_")
         except ValueError as exc:
             raise SkipSample("bad_token", token) from exc
-        row = idx.by_key.get((instance, sample))
+        row = idx.row_of(instance, sample)
         if row is None:
             raise SkipSample("no_annotation", token)
-
-        future = self.helper.get_future_for_agent(instance, sample, cfg.future_seconds, in_agent_frame=True)
-        future = np.asarray(future, np.float64).reshape(-1, 2)
-        if future.shape[0] < cfg.future_steps:
-            raise SkipSample("short_future", f"{future.shape[0]} of {cfg.future_steps} points")
-        future = future[: cfg.future_steps]
-        if not np.isfinite(future).all():
-            raise SkipSample("nan_future", token)
 
         origin_xy, yaw0 = idx.xy[row], float(idx.yaw[row])
         angle = math.pi / 2 - yaw0  # the devkit's angle_of_rotation: heading → +y
         c, s = math.cos(angle), math.sin(angle)
         rot = np.array([[c, -s], [s, c]])
 
+        future = _local(idx.xy[idx.future_rows(row, cfg.future_seconds, cfg.frequency_hz)], origin_xy, rot)
+        if future.shape[0] < cfg.future_steps:
+            raise SkipSample("short_future", f"{future.shape[0]} of {cfg.future_steps} points")
+        future = future[: cfg.future_steps]
+        if not np.isfinite(future).all():
+            raise SkipSample("nan_future", token)
+
         # target and surrounding agents share one vectorised path
-        rows = idx.by_sample.get(sample, np.zeros(0, np.int64))
+        rows = idx.rows_of_sample(sample)
         rows = rows[(rows != row) & (idx.category[rows] != 0)]
         x0, x1, y0, y1 = cfg.extent
         cur = _local(idx.xy[rows], origin_xy, rot)
@@ -169,7 +178,8 @@ class NuScenesAdapter:
             notes["no_history"] += 1
 
         agent_cur = feats[1:, -1, :2]
-        nodes = self._crop_graph(self.index.map_of_sample[sample], origin_xy, angle, rot)
+        map_name = idx.map_of_sample(sample)
+        nodes = self._crop_graph(map_name, origin_xy, angle, rot)
         node_poses, node_lengths, succ, prox = nodes
         n = node_lengths.shape[0]
         node_of_pose = np.repeat(np.arange(n), node_lengths)
@@ -189,7 +199,7 @@ class NuScenesAdapter:
         sample_rec = SceneSample(
             instance_token=instance,
             sample_token=sample,
-            map_name=self.index.map_of_sample[sample],
+            map_name=map_name,
             origin=np.array([origin_xy[0], origin_xy[1], yaw0], np.float64),
             target_hist=feats[0, :, :5].astype(np.float32),
             target_hist_mask=valid[0],
