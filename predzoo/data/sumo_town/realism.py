@@ -28,7 +28,7 @@ LANE_CHANGE_M = 2.0  # more than half a 3.2 m lane
 LANE_CHANGE_MAX_M = 8.0
 STOPPED_MPS = 0.5
 MOVING_MPS = 2.0
-THRESHOLDS = {"vehicles_on_drivable": 0.99}
+THRESHOLDS = {"vehicles_on_drivable": 0.99, "traversal_found": 0.95}
 
 
 def classify_manoeuvre(future_xy: np.ndarray, dyaw: float, v0: float, dt: float = 0.5) -> tuple[str, str]:
@@ -120,6 +120,19 @@ def realism_report(dataroot: str | Path, version: str = "v1.0-trainval", max_sam
         detail[det] += 1
     n_mix = sum(mix.values())
 
+    # --- ground-truth traversals, through predzoo's own adapter (the path training uses) -----------------
+    from predzoo.data.nuscenes_adapter import NuScenesAdapter, SkipSample
+
+    adapter = NuScenesAdapter(dataroot, version)
+    built = found = 0
+    for token in every[::stride]:
+        try:
+            sample, _ = adapter.build(token)
+        except SkipSample:
+            continue
+        built += 1
+        found += sample.gt_node_seq.size > 0
+
     ped_ann = sum(v for k, v in categories.items() if k.startswith("human.pedestrian"))
     report = {
         "dataroot": dataroot,
@@ -136,6 +149,8 @@ def realism_report(dataroot: str | Path, version: str = "v1.0-trainval", max_sam
         "manoeuvres": {m: mix[m] / n_mix if n_mix else 0.0 for m in MANOEUVRES},
         "manoeuvre_counts": {**{m: mix[m] for m in MANOEUVRES}, "stopping": detail["stopping"],
                              "starting": detail["starting"]},
+        "traversal_found": found / built if built else float("nan"),
+        "traversal_samples": built,
         "pedestrian_annotations": ped_ann,
         "pedestrian_instances": len(ped_instances),
         "samples_with_pedestrians": len(samples_with_ped) / len(nusc.sample) if nusc.sample else 0.0,
@@ -143,6 +158,7 @@ def realism_report(dataroot: str | Path, version: str = "v1.0-trainval", max_sam
     report["checks"] = {
         "vehicles_on_drivable>=0.99": report["vehicles_on_drivable"] >= THRESHOLDS["vehicles_on_drivable"],
         "every_manoeuvre_present": all(mix[m] > 0 for m in MANOEUVRES),
+        "traversal_found>=0.95": report["traversal_found"] >= THRESHOLDS["traversal_found"],
         "pedestrians_present": ped_ann > 0,
         "splits_non_empty": all(len(t) > 0 for t in split_tokens.values()),
     }
@@ -165,6 +181,7 @@ def format_report(report: dict) -> str:
         f"manoeuvres over the 6 s future (n={report['manoeuvres_counted']}): "
         + ", ".join(f"{m} {v:.1%}" for m, v in report["manoeuvres"].items())
         + f" [stopping {report['manoeuvre_counts']['stopping']}, starting {report['manoeuvre_counts']['starting']}]",
+        f"ground-truth traversal found for {report['traversal_found']:.2%} of {report['traversal_samples']} targets",
         f"pedestrians: {report['pedestrian_annotations']} annotations, {report['pedestrian_instances']} tracks, "
         f"in {report['samples_with_pedestrians']:.1%} of samples",
         "checks: " + ", ".join(f"{k} {'ok' if v else 'FAILED'}" for k, v in report["checks"].items()),
