@@ -26,7 +26,7 @@ BUFFER = 0.15
 def quaternion_yaw_array(q: np.ndarray) -> np.ndarray:
     """Yaw of (M, 4) quaternions (w, x, y, z): the heading of the rotated x axis, as pyquaternion's."""
     w, x, y, z = q.T
-    return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return np.arctan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z)  # exact for any norm
 
 
 def angle_diff_array(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -1,0 +1,243 @@
+"""``predzoo run`` and ``predzoo train``: train and evaluate one encoder × decoder combination.
+
+``run`` is the whole job: SUMO-town (unless ``--dataroot``), caches, training, evaluation on the test
+split against a constant-velocity baseline, ``metrics.json``/``metrics.md``, plots, and the table.
+``train`` only trains on given caches, and is what ``torchrun --nproc_per_node N -m predzoo train``
+launches for multi-process training.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+
+from predzoo.commands.data import progress_bar
+from predzoo.errors import PredzooError
+from predzoo.training.budgets import BUDGETS, budget
+from predzoo.training.config import RunConfig
+
+console = Console()
+#: columns of the printed table, in order
+TABLE_METRICS = (
+    "minADE_1",
+    "minADE_5",
+    "minADE_10",
+    "minFDE_1",
+    "MissRate_2_5",
+    "MissRate_2_10",
+    "OffRoadRate",
+)
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--encoder", default="gat2", help="encoder preset of registry.toml (default gat2)")
+    p.add_argument("--decoder", default="pgp", help="decoder preset of registry.toml (default pgp)")
+    p.add_argument(
+        "--budget", default="quick", choices=sorted(BUDGETS), help="training budget (default quick)"
+    )
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--pretrain-epochs", type=int, default=None)
+    p.add_argument("--finetune-epochs", type=int, default=None)
+    p.add_argument("--batch-size", type=int, default=None)
+    p.add_argument("--lr", type=float, default=None)
+    p.add_argument("--optimizer", default=None, help="adam (paper) or adamw_step (reference code)")
+    p.add_argument(
+        "--num-samples", type=int, default=None, help="traversal samples per target (decoder option)"
+    )
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    run = sub.add_parser("run", help="train and evaluate one combination end to end (SUMO-town by default)")
+    _common(run)
+    run.add_argument(
+        "--dataroot", type=Path, default=None, help="nuScenes-format dataroot (default: SUMO-town)"
+    )
+    run.add_argument("--version", default="v1.0-trainval")
+    run.add_argument(
+        "--splits",
+        default="train,train_val,val",
+        help="train, model-selection and test splits (comma-separated)",
+    )
+    run.add_argument("--preset", default="quick", help="SUMO-town preset when no --dataroot (quick, full)")
+    run.add_argument("--seeds", type=int, default=1, help="train this many seeds and report mean ± std")
+    run.add_argument("--out", type=Path, default=Path("runs"), help="parent folder of the run folders")
+    run.add_argument("--workers", type=int, default=2, help="processes for cache preparation")
+    run.set_defaults(func=run_command)
+
+    train = sub.add_parser("train", help="train on prepared caches (torchrun-compatible)")
+    _common(train)
+    train.add_argument("--train-cache", type=Path, required=True)
+    train.add_argument("--val-cache", type=Path, required=True)
+    train.add_argument("--out", type=Path, required=True, help="run folder")
+    train.set_defaults(func=train_command)
+
+
+def run_config_from_args(args: argparse.Namespace, seed: int | None = None) -> RunConfig:
+    fields: dict[str, Any] = {"encoder": args.encoder, "decoder": args.decoder, **budget(args.budget)}
+    fields["seed"] = args.seed if seed is None else seed
+    for name in ("pretrain_epochs", "finetune_epochs", "batch_size", "lr", "optimizer"):
+        value = getattr(args, name)
+        if value is not None:
+            fields[name] = value
+    if args.num_samples is not None:
+        fields["num_samples"] = args.num_samples
+    return RunConfig.from_dict(fields)
+
+
+class TrainingView:
+    """Rich progress for training: one bar for epochs, one for the steps of the current epoch."""
+
+    def __init__(self, bar: Any, label: str) -> None:
+        self.bar, self.label = bar, label
+        self.epochs = bar.add_task(f"{label} epochs", total=None)
+        self.steps = bar.add_task("steps", total=None)
+
+    def __call__(self, event: dict[str, Any]) -> None:
+        kind = event["event"]
+        if kind == "start":
+            self.bar.update(self.epochs, total=event["epochs"], completed=event["start_epoch"])
+            self.bar.update(self.steps, total=event["steps_per_epoch"], completed=0)
+        elif kind == "step":
+            losses = " ".join(
+                f"{k} {v:.3f}" for k, v in event.items() if k not in ("event", "epoch", "step", "stage")
+            )
+            self.bar.update(
+                self.steps,
+                completed=event["step"] + 1,
+                description=f"epoch {event['epoch']} {event['stage']}: {losses}",
+            )
+        elif kind == "epoch":
+            val = event.get("val_minADE_10")
+            note = f" (val minADE_10 {val:.3f})" if val is not None else ""
+            self.bar.update(
+                self.epochs, completed=event["epoch"] + 1, description=f"{self.label} epochs{note}"
+            )
+            self.bar.update(self.steps, completed=0)
+
+
+def train_command(args: argparse.Namespace) -> int:
+    from predzoo.training.trainer import init_distributed, train
+
+    distributed = init_distributed()
+    run = run_config_from_args(args)
+    import torch.distributed as dist
+
+    rank = dist.get_rank() if distributed else 0
+    if rank == 0:
+        with progress_bar() as bar:
+            result = train(
+                run,
+                args.train_cache,
+                args.val_cache,
+                args.out,
+                resume=args.resume,
+                device=args.device,
+                on_event=TrainingView(bar, f"{run.encoder}+{run.decoder}"),
+            )
+        console.print(
+            f"best epoch {result.best_epoch}: val minADE_10 {result.best_metric:.3f}; checkpoints in {args.out}"
+        )
+    else:
+        train(run, args.train_cache, args.val_cache, args.out, resume=args.resume, device=args.device)
+    if distributed:
+        dist.destroy_process_group()
+    return 0
+
+
+def run_command(args: argparse.Namespace) -> int:
+    from predzoo import pipeline
+    from predzoo.evaluation.report import evaluate_run, format_table
+    from predzoo.training.trainer import train
+
+    with progress_bar() as bar:
+        if args.dataroot is None:
+            task = bar.add_task("SUMO-town", total=1.0)
+            source = pipeline.sumo_town(
+                args.preset,
+                0,
+                progress=lambda stage, f: bar.update(task, completed=f, description=f"SUMO-town: {stage}"),
+            )
+        else:
+            names = args.splits.split(",")
+            if len(names) != 3:
+                raise PredzooError(f"--splits needs three comma-separated split names, got {args.splits!r}")
+            source = pipeline.DataSource(args.dataroot, args.version, *names)
+        caches = {}
+        for split in (source.train, source.select, source.test):
+            task = bar.add_task(f"cache {split}", total=None)
+            caches[split] = pipeline.prepared(
+                source,
+                split,
+                workers=args.workers,
+                progress=lambda d, t, task=task: bar.update(task, completed=d, total=t),
+            )
+            bar.update(task, completed=1, total=1)
+
+        results: list[dict[str, float]] = []
+        baseline: dict[str, float] | None = None
+        run_dirs = []
+        for k in range(args.seeds):
+            run = run_config_from_args(args, seed=args.seed + k)
+            run_dir = args.out / f"{run.encoder}-{run.decoder}-seed{run.seed}"
+            if (run_dir / "metrics.json").is_file() and not args.resume:
+                raise PredzooError(
+                    f"{run_dir} already holds a finished run; pass --resume to reuse it, or pick --out"
+                )
+            train(
+                run,
+                caches[source.train],
+                caches[source.select],
+                run_dir,
+                resume=args.resume,
+                device=args.device,
+                on_event=TrainingView(bar, f"{run.encoder}+{run.decoder} seed {run.seed}"),
+            )
+            task = bar.add_task(f"evaluate {source.test}", total=None)
+            metrics, baseline = evaluate_run(
+                run_dir,
+                caches[source.test],
+                source,
+                device=args.device,
+                progress=lambda d, t, task=task: bar.update(task, completed=d, total=t),
+            )
+            results.append(metrics)
+            run_dirs.append(run_dir)
+
+    rows = {f"{args.encoder} + {args.decoder}": results}
+    if baseline is not None:
+        rows["constant velocity"] = [baseline]
+    table = format_table(rows, TABLE_METRICS)
+    console.print(table_to_rich(rows, TABLE_METRICS, title=f"{source.test} split of {source.dataroot}"))
+    summary_dir = run_dirs[0] if len(run_dirs) == 1 else args.out
+    (summary_dir / "metrics.md").write_text(table + "\n")
+    if len(results) > 1:
+        (args.out / f"{args.encoder}-{args.decoder}-seeds.json").write_text(json.dumps(results, indent=1))
+    console.print(f"outputs: {', '.join(str(d) for d in run_dirs)}")
+    return 0
+
+
+def table_to_rich(rows: dict[str, list[dict[str, float]]], metrics: tuple[str, ...], title: str) -> Table:
+    table = Table(title=title)
+    table.add_column("model")
+    for m in metrics:
+        table.add_column(m, justify="right")
+    for name, runs in rows.items():
+        cells = []
+        for m in metrics:
+            values = [r[m] for r in runs if m in r]
+            if not values:
+                cells.append("–")
+            elif len(values) == 1:
+                cells.append(f"{values[0]:.3f}")
+            else:
+                cells.append(f"{statistics.mean(values):.3f} ± {statistics.stdev(values):.3f}")
+        table.add_row(name, *cells)
+    return table

@@ -1,0 +1,1 @@
+"""Scoring predictions: nuScenes leaderboard metrics, diversity metrics and the challenge submission JSON."""

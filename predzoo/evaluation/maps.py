@@ -1,0 +1,161 @@
+"""Frames and map geometry that the metrics need: agent ↔ global coordinates, drivable areas, lane poses.
+
+The agent frame is the devkit's ``in_agent_frame``: ``local = R(π/2 − yaw) · (global − xy)``, with
+``origin = (x, y, yaw)`` the target's global pose (:mod:`predzoo.schema`). :func:`local_to_global` is
+``nuscenes.prediction.helper.convert_local_coords_to_global`` written for batches (the same rotation
+angle, ``−(π/2 − yaw)``, so results agree with the devkit to rounding).
+
+:class:`EvalMaps` loads what a map contributes to scoring once per map and keeps it: the union of its
+drivable-area polygons, prepared for vectorised ``shapely.contains_xy``, and its :class:`MapLaneGraph`
+with a KD-tree over the lane poses.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from pathlib import Path
+
+import numpy as np
+import shapely
+from scipy.spatial import cKDTree
+
+from predzoo.config import SceneConfig
+from predzoo.data.lane_graph import MapLaneGraph
+from predzoo.errors import DatarootError
+
+
+def _rotation(origin: np.ndarray, inverse: bool) -> tuple[np.ndarray, np.ndarray]:
+    """cos, sin of the devkit's rotation angle (π/2 − yaw), negated for local → global."""
+    angle = np.pi / 2 - np.asarray(origin, np.float64)[..., 2]
+    if inverse:
+        angle = -angle
+    return np.cos(angle), np.sin(angle)
+
+
+def _broadcast(origin: np.ndarray, ndim: int) -> np.ndarray:
+    """Reshape (B, 3) → (B, 1, …, 1, 3) so it broadcasts over the point axes of an ``ndim``-dim array."""
+    origin = np.asarray(origin, np.float64)
+    return origin.reshape(origin.shape[:-1] + (1,) * (ndim - origin.ndim) + (3,))
+
+
+def local_to_global(points: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """Agent-frame points (B, …, 2) to the global frame, float64; ``origin`` is (B, 3) x, y, yaw."""
+    pts = np.asarray(points, np.float64)
+    o = _broadcast(origin, pts.ndim)
+    c, s = _rotation(o, inverse=True)
+    x, y = pts[..., 0], pts[..., 1]
+    return np.stack([c * x - s * y + o[..., 0], s * x + c * y + o[..., 1]], axis=-1)
+
+
+def global_to_local(points: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """Global points (B, …, 2) to each target's agent frame, float64 (inverse of :func:`local_to_global`)."""
+    pts = np.asarray(points, np.float64)
+    o = _broadcast(origin, pts.ndim)
+    c, s = _rotation(o, inverse=False)
+    x, y = pts[..., 0] - o[..., 0], pts[..., 1] - o[..., 1]
+    return np.stack([c * x - s * y, s * x + c * y], axis=-1)
+
+
+def drivable_union(polygons: list[shapely.Geometry]) -> shapely.Geometry:
+    """One prepared geometry of all drivable-area polygons (invalid rings repaired first)."""
+    fixed = [p if p.is_valid else shapely.make_valid(p) for p in polygons]
+    geom = shapely.union_all(fixed) if fixed else shapely.Polygon()
+    shapely.prepare(geom)
+    return geom
+
+
+def drivable_area_of(nusc_map: object) -> shapely.Geometry:
+    """The drivable area of a devkit ``NuScenesMap``: every polygon of every ``drivable_area`` record."""
+    polygons = [
+        nusc_map.extract_polygon(token)  # type: ignore[attr-defined]
+        for record in nusc_map.drivable_area  # type: ignore[attr-defined]
+        for token in record["polygon_tokens"]
+    ]
+    return drivable_union(polygons)
+
+
+class EvalMaps:
+    """Per-map scoring geometry, loaded on first use and kept.
+
+    Build it with :meth:`from_adapter` (reuses the adapter's lane graphs), from a dataroot, or from
+    ready geometry (:meth:`from_geometry`, for tests and non-nuScenes maps).
+
+    :param dataroot: a nuScenes-format dataroot whose ``maps/expansion/<map>.json`` are read.
+    :param config: the scene config used to build lane graphs (pose spacing, node size).
+    :param lane_graph: a function giving the lane graph of a map (e.g. ``adapter.lane_graph``); by
+        default graphs are built here from the map files.
+    """
+
+    def __init__(
+        self,
+        dataroot: str | Path | None = None,
+        config: SceneConfig | None = None,
+        lane_graph: Callable[[str], MapLaneGraph] | None = None,
+    ) -> None:
+        self.dataroot = Path(dataroot) if dataroot is not None else None
+        self.config = config or SceneConfig()
+        self._lane_graph_fn = lane_graph
+        self._nusc_maps: dict[str, object] = {}
+        self._drivable: dict[str, shapely.Geometry] = {}
+        self._graphs: dict[str, MapLaneGraph] = {}
+        self._trees: dict[str, cKDTree] = {}
+        self._lane_of_pose: dict[str, np.ndarray] = {}
+
+    @classmethod
+    def from_adapter(cls, adapter: object) -> EvalMaps:
+        """Scoring maps for the dataroot a :class:`~predzoo.data.nuscenes_adapter.NuScenesAdapter` reads."""
+        return cls(adapter.dataroot, adapter.config, adapter.lane_graph)  # type: ignore[attr-defined]
+
+    @classmethod
+    def from_geometry(
+        cls,
+        drivable: Mapping[str, shapely.Geometry] | None = None,
+        lane_graphs: Mapping[str, MapLaneGraph] | None = None,
+    ) -> EvalMaps:
+        """Scoring maps from given drivable areas and lane graphs; no file is read."""
+        maps = cls()
+        for name, geom in (drivable or {}).items():
+            shapely.prepare(geom)
+            maps._drivable[name] = geom
+        maps._graphs.update(lane_graphs or {})
+        return maps
+
+    def _nusc_map(self, map_name: str) -> object:
+        if map_name not in self._nusc_maps:
+            if self.dataroot is None:
+                raise DatarootError(f"no geometry for map {map_name!r} and no dataroot to load it from")
+            path = self.dataroot / "maps" / "expansion" / f"{map_name}.json"
+            if not path.is_file():
+                raise DatarootError(f"map expansion file {path} is missing (map {map_name!r})")
+            from nuscenes.map_expansion.map_api import NuScenesMap
+
+            self._nusc_maps[map_name] = NuScenesMap(dataroot=str(self.dataroot), map_name=map_name)
+        return self._nusc_maps[map_name]
+
+    def drivable_area(self, map_name: str) -> shapely.Geometry:
+        """The prepared union of ``map_name``'s drivable-area polygons (global frame)."""
+        if map_name not in self._drivable:
+            self._drivable[map_name] = drivable_area_of(self._nusc_map(map_name))
+        return self._drivable[map_name]
+
+    def lane_graph(self, map_name: str) -> MapLaneGraph:
+        """The lane graph of ``map_name`` (global lane poses, ``lane_of_node``, ``lane_tokens``)."""
+        if map_name not in self._graphs:
+            if self._lane_graph_fn is not None:
+                self._graphs[map_name] = self._lane_graph_fn(map_name)
+            else:
+                self._graphs[map_name] = MapLaneGraph.build(self._nusc_map(map_name), self.config)  # type: ignore[arg-type]
+        return self._graphs[map_name]
+
+    def pose_tree(self, map_name: str) -> cKDTree:
+        """A KD-tree over the (x, y) of every lane pose of ``map_name``, row-aligned with ``poses``."""
+        if map_name not in self._trees:
+            self._trees[map_name] = cKDTree(self.lane_graph(map_name).poses[:, :2])
+        return self._trees[map_name]
+
+    def lane_of_pose(self, map_name: str) -> np.ndarray:
+        """(P,) index into ``lane_tokens`` of each lane pose of ``map_name``."""
+        if map_name not in self._lane_of_pose:
+            graph = self.lane_graph(map_name)
+            self._lane_of_pose[map_name] = np.repeat(graph.lane_of_node, np.diff(graph.offsets))
+        return self._lane_of_pose[map_name]

@@ -1,0 +1,84 @@
+"""Score a finished run on the test split and write its report: ``metrics.json``, plots, the baseline."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from predzoo.data.dataset import CacheDataset, make_loader
+from predzoo.evaluation.baselines import constant_velocity
+from predzoo.evaluation.evaluate import predictions
+from predzoo.evaluation.maps import EvalMaps
+from predzoo.evaluation.metrics import MetricAccumulator, format_table
+from predzoo.pipeline import DataSource
+from predzoo.training.config import RunConfig
+from predzoo.training.trainer import BEST, build_model, load_checkpoint
+
+PLOTS = 4
+
+__all__ = ["evaluate_run", "format_table"]
+
+
+def load_model(run_dir: Path, which: str = BEST) -> tuple[Any, dict[str, Any]]:
+    """The model of a run folder, with the weights of ``best.pt`` (or ``last.pt``)."""
+    ckpt = load_checkpoint(run_dir / which)
+    run = RunConfig.from_dict(ckpt["run"])
+    model = build_model(run)
+    model.load_state_dict(ckpt["model"])
+    return model, ckpt
+
+
+def evaluate_run(
+    run_dir: Path,
+    test_cache: Path,
+    source: DataSource,
+    device: str | torch.device = "cpu",
+    progress: Callable[[int, int], None] | None = None,
+    batch_size: int = 32,
+) -> tuple[dict[str, float], dict[str, float]]:
+    """Metrics of the run's best checkpoint and of the constant-velocity baseline on ``test_cache``.
+
+    Writes ``metrics.json`` (both, plus provenance) and ``plots/*.png`` into ``run_dir``.
+    """
+    from predzoo.reports.plots import plot_sample
+
+    model, ckpt = load_model(run_dir)
+    model.to(device)
+    dataset = CacheDataset(test_cache)
+    loader = make_loader(dataset, batch_size)
+    maps = EvalMaps(source.dataroot, dataset.config)
+    acc, base = MetricAccumulator(maps=maps), MetricAccumulator(maps=maps)
+    plots = run_dir / "plots"
+    plots.mkdir(exist_ok=True)
+    seed = ckpt["run"]["seed"]
+    done = 0
+    for i, (batch, pred) in enumerate(predictions(model, loader, seed=seed, device=device)):
+        acc.update(pred, batch)
+        base.update(constant_velocity(batch), batch)
+        if i == 0:
+            for j in range(min(PLOTS, batch.size)):
+                plot_sample((batch, j), pred, plots / f"sample-{j}.png", title=f"{batch.tokens[j][:8]}… {model.decoder.name}")
+        done += batch.size
+        if progress:
+            progress(done, len(dataset))
+    metrics, baseline = acc.compute(), base.compute()
+    (run_dir / "metrics.json").write_text(
+        json.dumps(
+            {
+                "metrics": metrics,
+                "constant_velocity": baseline,
+                "best_epoch": ckpt["best_epoch"],
+                "run": ckpt["run"],
+                "model": ckpt["model_description"],
+                "test_split": source.test,
+                "dataroot": str(source.dataroot),
+                "samples": len(dataset),
+            },
+            indent=1,
+        )
+    )
+    return metrics, baseline

@@ -1,0 +1,68 @@
+"""The steps ``predzoo run`` and the leaderboard share: find or make the data, prepare caches, train,
+evaluate. Each step is cached on disk, so a rerun only does what is missing.
+
+Where things go: ``$PREDZOO_HOME`` (default ``./data``) holds SUMO-town dataroots and caches; a run's
+outputs go under ``--out`` (default ``./runs``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from predzoo.config import SceneConfig
+from predzoo.data.cache import prepare, read_manifest
+
+SUMO_VERSION = "v1.0-trainval"
+#: the splits a run uses: train on ``train``, select on ``train_val``, report on ``val``
+TRAIN_SPLIT, SELECT_SPLIT, TEST_SPLIT = "train", "train_val", "val"
+
+
+def data_home() -> Path:
+    return Path(os.environ.get("PREDZOO_HOME", "data"))
+
+
+@dataclass(frozen=True)
+class DataSource:
+    """A dataroot, its table version and its split names."""
+
+    dataroot: Path
+    version: str
+    train: str = TRAIN_SPLIT
+    select: str = SELECT_SPLIT
+    test: str = TEST_SPLIT
+
+    @property
+    def key(self) -> str:
+        return hashlib.sha256(f"{self.dataroot.resolve()}|{self.version}".encode()).hexdigest()[:10]
+
+
+def sumo_town(preset: str = "quick", seed: int = 0, progress: Callable[[str, float], None] | None = None) -> DataSource:
+    """The SUMO-town dataroot of ``preset`` (simulated on first use, then reused)."""
+    from predzoo.data.sumo_town import synthesize
+
+    root = synthesize(data_home() / f"sumo-town-{preset}-seed{seed}", preset=preset, seed=seed, progress=progress)
+    return DataSource(Path(root), SUMO_VERSION)
+
+
+def cache_dir(source: DataSource, split: str, config: SceneConfig) -> Path:
+    return data_home() / "cache" / f"{source.dataroot.name}-{source.key}" / f"{split}-{config.digest()}"
+
+
+def prepared(
+    source: DataSource,
+    split: str,
+    config: SceneConfig | None = None,
+    workers: int = 2,
+    progress: Callable[[int, int], None] | None = None,
+) -> Path:
+    """The cache folder of ``split``, prepared (or finished) if needed."""
+    config = config or SceneConfig()
+    out = cache_dir(source, split, config)
+    manifest = read_manifest(out) if out.exists() else None
+    if not (manifest and manifest.get("complete")):
+        prepare(source.dataroot, source.version, split, out, config=config, workers=workers, progress=progress)
+    return out

@@ -1,0 +1,79 @@
+"""The run config: what to train, on what budget, with which optimiser — everything a run's result depends on.
+
+Defaults follow the paper (appendix A.6): Adam at 1e-3, batch 32, pre-training along ground-truth
+traversals, then fine-tuning on sampled ones. The reference code's AdamW with step decay is the named
+alternative ``optimizer = "adamw_step"``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+from predzoo.errors import PluginError
+
+OPTIMIZERS = ("adam", "adamw_step")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """One training run. :meth:`digest` keys checkpoints and leaderboard results."""
+
+    encoder: str = "gat2"
+    decoder: str = "pgp"
+    seed: int = 0
+    #: epochs of each stage: decoding along the ground-truth traversal, then along sampled traversals.
+    pretrain_epochs: int = 4
+    finetune_epochs: int = 8
+    batch_size: int = 32
+    optimizer: str = "adam"
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    #: step decay (``adamw_step``; also applied to ``adam`` when ``lr_step_epochs`` > 0): lr × gamma every N epochs.
+    lr_step_epochs: int = 0
+    lr_gamma: float = 0.5
+    grad_clip: float = 10.0
+    flip_prob: float = 0.5
+    #: traversal / latent samples per target for decoders that sample (0: the preset's value). A budget
+    #: setting, so decoders without a ``num_samples`` option ignore it.
+    num_samples: int = 0
+    #: decoder preset overrides, checked against the decoder's Config (an unknown key is an error).
+    decoder_options: dict[str, Any] = field(default_factory=dict)
+    #: the first N training / validation samples only (0 = all): for smoke tests and tiny leaderboards.
+    train_limit: int = 0
+    val_limit: int = 0
+    #: DataLoader worker processes (does not change results).
+    num_workers: int = 0
+
+    @property
+    def epochs(self) -> int:
+        return self.pretrain_epochs + self.finetune_epochs
+
+    def stage_of(self, epoch: int) -> str:
+        return "pretrain" if epoch < self.pretrain_epochs else "finetune"
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> RunConfig:
+        known = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - set(known))
+        if unknown:
+            raise PluginError(
+                f"unknown run option(s): {', '.join(unknown)}; known: {', '.join(sorted(known))}"
+            )
+        config = cls(**data)
+        if config.optimizer not in OPTIMIZERS:
+            raise PluginError(
+                f"unknown optimizer {config.optimizer!r}; choose one of {', '.join(OPTIMIZERS)}"
+            )
+        return config
+
+    def digest(self) -> str:
+        """Everything that shapes the result (not the number of loader workers)."""
+        payload = {k: v for k, v in self.to_dict().items() if k != "num_workers"}
+        return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]

@@ -1,0 +1,105 @@
+"""Training: two stages, exact resume after a kill, two-process DDP, and clear errors."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from predzoo.cli import main
+from predzoo.data.cache import prepare
+from predzoo.data.fixture import VERSION
+from predzoo.errors import PredzooError
+from predzoo.training.config import RunConfig
+from predzoo.training.trainer import BEST, LAST, load_checkpoint, train
+
+TINY = RunConfig(
+    encoder="gat2",
+    decoder="pgp",
+    pretrain_epochs=1,
+    finetune_epochs=2,
+    batch_size=16,
+    train_limit=48,
+    val_limit=32,
+    num_samples=40,
+)
+
+
+@pytest.fixture(scope="module")
+def caches(fixture_root, adapter, tmp_path_factory):
+    root = tmp_path_factory.mktemp("caches")
+    train_dir, val_dir = root / "train", root / "val"
+    prepare(fixture_root, VERSION, "mini_train", train_dir, adapter=adapter)
+    prepare(fixture_root, VERSION, "mini_val", val_dir, adapter=adapter)
+    return train_dir, val_dir
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(caches, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "full"
+    return train(TINY, *caches, out), out
+
+
+def test_training_runs_both_stages_and_keeps_the_best(uninterrupted):
+    result, out = uninterrupted
+    assert [h["stage"] for h in result.history] == ["pretrain", "finetune", "finetune"]
+    assert (out / LAST).is_file() and (out / BEST).is_file() and (out / "log.jsonl").is_file()
+    best = load_checkpoint(out / BEST)
+    assert best["epoch"] == result.best_epoch
+    assert result.best_metric == min(h["val_minADE_10"] for h in result.history)
+    assert all(h["train_bc"] > 0 for h in result.history)
+
+
+def test_resume_after_a_kill_ends_exactly_like_an_uninterrupted_run(caches, uninterrupted, tmp_path):
+    result, full_out = uninterrupted
+    out = tmp_path / "killed"
+
+    def kill_after_first_epoch(event):
+        if event["event"] == "epoch" and event["epoch"] == 0:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(TINY, *caches, out, on_event=kill_after_first_epoch)
+    assert load_checkpoint(out / LAST)["epoch"] == 0
+    with pytest.raises(PredzooError, match="--resume"):
+        train(TINY, *caches, out)
+    resumed = train(TINY, *caches, out, resume=True)
+    assert resumed.history == result.history
+    a, b = load_checkpoint(out / LAST)["model"], load_checkpoint(full_out / LAST)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_checkpoint_of_another_model_is_refused(caches, uninterrupted):
+    _, out = uninterrupted
+    other = RunConfig(**{**TINY.to_dict(), "decoder": "mtp"})
+    with pytest.raises(PredzooError, match="belongs to another run"):
+        train(other, *caches, out, resume=True)
+    with pytest.raises(PredzooError, match="no checkpoint"):
+        load_checkpoint(out / "missing.pt")
+    (out / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(PredzooError, match="cannot be read"):
+        load_checkpoint(out / "junk.pt")
+
+
+def test_two_process_training_writes_a_loadable_rank0_checkpoint(caches, tmp_path):
+    out = tmp_path / "ddp"
+    env = {**os.environ, "PREDZOO_DISABLE_PLUGIN_AUTOLOAD": "1", "OMP_NUM_THREADS": "1"}
+    cmd = [
+        sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
+        "-m", "predzoo", "train", "--budget", "tiny", "--pretrain-epochs", "1", "--finetune-epochs", "1",
+        "--num-samples", "20", "--train-cache", str(caches[0]), "--val-cache", str(caches[1]), "--out", str(out),
+    ]  # fmt: skip
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    ckpt = load_checkpoint(out / LAST)
+    assert ckpt["epoch"] == 1 and len(ckpt["history"]) == 2
+    lines = (out / "log.jsonl").read_text().splitlines()
+    assert len(lines) == 2, "only rank 0 may write the log"
+
+
+def test_run_reports_a_bad_dataroot_in_one_line(tmp_path, capsys):
+    assert main(["run", "--dataroot", str(tmp_path / "nowhere"), "--out", str(tmp_path / "runs")]) == 1
+    assert "does not exist" in capsys.readouterr().err
