@@ -20,11 +20,7 @@ from nuscenes.map_expansion.map_api import NuScenesMap
 from scipy.spatial import cKDTree
 
 from predzoo.config import SceneConfig
-
-
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Wrap radians to (−π, π]."""
-    return np.pi - np.mod(np.pi - a, 2 * np.pi)
+from predzoo.geometry import polygon_union, wrap_angle
 
 
 def resample_polyline(poses: np.ndarray, spacing: float) -> np.ndarray:
@@ -42,12 +38,6 @@ def resample_polyline(poses: np.ndarray, spacing: float) -> np.ndarray:
     out[:, 1] = np.interp(s, arc, xy[:, 1])
     out[:, 2] = wrap_angle(np.interp(s, arc, yaw))
     return out
-
-
-def _union(polygons: list[shapely.Geometry]) -> shapely.Geometry:
-    geom = shapely.union_all(polygons) if polygons else shapely.Polygon()
-    shapely.prepare(geom)
-    return geom
 
 
 @dataclass
@@ -116,7 +106,7 @@ class MapLaneGraph:
         for col, layer in ((0, "stop_line"), (1, "ped_crossing")):
             polys = [nusc_map.extract_polygon(r["polygon_token"]) for r in getattr(nusc_map, layer)]
             if polys:
-                flags[:, col] = shapely.contains_xy(_union(polys), xyyaw[:, 0], xyyaw[:, 1])
+                flags[:, col] = shapely.contains_xy(polygon_union(polys), xyyaw[:, 0], xyyaw[:, 1])
 
         mins = np.minimum.reduceat(xyyaw[:, :2], offsets[:-1], axis=0) if n else np.zeros((0, 2))
         maxs = np.maximum.reduceat(xyyaw[:, :2], offsets[:-1], axis=0) if n else np.zeros((0, 2))

@@ -27,8 +27,9 @@ from nuscenes.prediction import PredictHelper
 
 from predzoo.config import SceneConfig
 from predzoo.data.annotations import PEDESTRIAN, AnnotationIndex
-from predzoo.data.lane_graph import MapLaneGraph, wrap_angle
+from predzoo.data.lane_graph import MapLaneGraph
 from predzoo.errors import DatarootError
+from predzoo.geometry import wrap_angle
 from predzoo.schema import END, SceneSample
 
 SPLITS = ("mini_train", "mini_val", "train", "train_val", "val")

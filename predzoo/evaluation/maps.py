@@ -22,6 +22,7 @@ from scipy.spatial import cKDTree
 from predzoo.config import SceneConfig
 from predzoo.data.lane_graph import MapLaneGraph
 from predzoo.errors import DatarootError
+from predzoo.geometry import polygon_union
 
 
 def _rotation(origin: np.ndarray, inverse: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -57,11 +58,8 @@ def global_to_local(points: np.ndarray, origin: np.ndarray) -> np.ndarray:
 
 
 def drivable_union(polygons: list[shapely.Geometry]) -> shapely.Geometry:
-    """One prepared geometry of all drivable-area polygons (invalid rings repaired first)."""
-    fixed = [p if p.is_valid else shapely.make_valid(p) for p in polygons]
-    geom = shapely.union_all(fixed) if fixed else shapely.Polygon()
-    shapely.prepare(geom)
-    return geom
+    """One prepared (multi)polygon of all drivable-area polygons; see :func:`predzoo.geometry.polygon_union`."""
+    return polygon_union(polygons)
 
 
 def drivable_area_of(nusc_map: object) -> shapely.Geometry:

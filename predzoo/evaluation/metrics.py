@@ -66,6 +66,7 @@ import shapely
 from scipy.spatial import cKDTree
 
 from predzoo.evaluation.maps import EvalMaps, local_to_global
+from predzoo.geometry import wrap_angle
 
 if TYPE_CHECKING:
     from predzoo.data.batch import Batch
@@ -100,11 +101,6 @@ def as_numpy(x: Any) -> np.ndarray:
 
         return x.detach().to("cpu", torch.float64).numpy()
     return np.asarray(x, np.float64)
-
-
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Wrap radians to (−π, π]."""
-    return np.pi - np.mod(np.pi - a, 2 * np.pi)
 
 
 def miss_key(k: int, threshold: float = MISS_THRESHOLD) -> str:

@@ -202,6 +202,7 @@ def train(
         train_set.set_epoch(epoch)
         sums: dict[str, float] = {}
         seen = 0
+        epoch_t0 = time.perf_counter()
         for step, batch in enumerate(loader):
             batch = batch.to(device)
             losses = step_module(batch, step_generator(run.seed, epoch, step, rank))
@@ -229,8 +230,11 @@ def train(
             "stage": stage,
             **{f"train_{k}": v / seen for k, v in sums.items()},
         }
+        timing = {"train_seconds": time.perf_counter() - epoch_t0}
         if rank == 0:
+            val_t0 = time.perf_counter()
             metrics = validate(model, val_loader, run.seed, device)
+            timing["val_seconds"] = time.perf_counter() - val_t0
             record.update({f"val_{k}": v for k, v in metrics.items()})
             improved = metrics[SELECT_METRIC] < best_metric
             if improved:
@@ -253,7 +257,7 @@ def train(
                 save_atomic(ckpt, out / BEST)
             save_atomic(ckpt, last)  # last, so that a kill between the two never loses the best
             with open(out / "log.jsonl", "a") as log:
-                log.write(json.dumps(record) + "\n")
+                log.write(json.dumps({**record, **timing}) + "\n")
         if world > 1:
             dist.barrier()
         emit({"event": "epoch", **record})

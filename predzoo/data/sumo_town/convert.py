@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from predzoo.data.nuscenes_writer import AgentTrack, SceneRecord
+from predzoo.geometry import wrap_angle
 
 from .demand import ALL_TYPES, VType
 from .simulate import STEP_S, Fcd
@@ -35,11 +36,6 @@ class Poses:
     vtypes: list[VType]
     frame_start: np.ndarray  # rows of frame k are frame_start[k - k_min] : frame_start[k - k_min + 1]
     k_min: int
-
-
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Wrap to (-pi, pi]."""
-    return np.pi - np.mod(np.pi - a, 2 * np.pi)
 
 
 def to_poses(fcd: Fcd, offset: np.ndarray) -> Poses:

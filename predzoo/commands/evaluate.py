@@ -1,0 +1,104 @@
+"""``predzoo evaluate``, ``predzoo submit`` and ``predzoo show``: use a trained run on a prepared cache."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from rich.console import Console
+
+from predzoo.commands.data import progress_bar
+from predzoo.errors import PredzooError
+
+console = Console()
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    ev = sub.add_parser("evaluate", help="score a run's best checkpoint on a prepared cache")
+    ev.add_argument("--run", type=Path, required=True, help="run folder (holds best.pt)")
+    ev.add_argument("--cache", type=Path, required=True, help="prepared cache of the split to score")
+    ev.add_argument("--dataroot", type=Path, default=None, help="for OffRoadRate and lanes_10 (the maps)")
+    ev.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    ev.set_defaults(func=evaluate_command)
+
+    sm = sub.add_parser("submit", help="write the prediction challenge's submission JSON (global frame)")
+    sm.add_argument("--run", type=Path, required=True)
+    sm.add_argument("--cache", type=Path, required=True)
+    sm.add_argument("--out", type=Path, required=True, help="submission file to write")
+    sm.set_defaults(func=submit_command)
+
+    sh = sub.add_parser("show", help="render samples of a cache (and a run's predictions) as PNGs")
+    sh.add_argument("--cache", type=Path, required=True)
+    sh.add_argument("--index", type=int, nargs="+", default=[0], help="sample indices")
+    sh.add_argument("--run", type=Path, default=None, help="draw this run's predictions too")
+    sh.add_argument("--out", type=Path, default=Path("plots"), help="folder for the PNGs")
+    sh.set_defaults(func=show_command)
+
+
+def _scored(args: argparse.Namespace):
+    from predzoo.data.dataset import CacheDataset, make_loader
+    from predzoo.evaluation.evaluate import predictions
+    from predzoo.evaluation.report import load_model
+
+    model, ckpt = load_model(args.run)
+    dataset = CacheDataset(args.cache)
+    return dataset, predictions(model, make_loader(dataset, 32), seed=ckpt["run"]["seed"])
+
+
+def evaluate_command(args: argparse.Namespace) -> int:
+    from predzoo.evaluation.maps import EvalMaps
+    from predzoo.evaluation.metrics import MetricAccumulator, format_table
+
+    dataset, preds = _scored(args)
+    acc = MetricAccumulator(maps=EvalMaps(args.dataroot, dataset.config) if args.dataroot else None)
+    with progress_bar() as bar:
+        task = bar.add_task("evaluate", total=len(dataset))
+        for batch, pred in preds:
+            acc.update(pred, batch)
+            bar.advance(task, batch.size)
+    metrics = acc.compute()
+    if args.json:
+        print(json.dumps(metrics, indent=1))
+    else:
+        console.print(format_table({str(args.run): metrics}))
+    return 0
+
+
+def submit_command(args: argparse.Namespace) -> int:
+    from predzoo.evaluation.submission import submission_records, write_submission
+
+    dataset, preds = _scored(args)
+    records = []
+    with progress_bar() as bar:
+        task = bar.add_task("predict", total=len(dataset))
+        for batch, pred in preds:
+            records.extend(submission_records(pred, batch))
+            bar.advance(task, batch.size)
+    write_submission(args.out, records)
+    console.print(f"{len(records)} predictions written to {args.out}")
+    return 0
+
+
+def show_command(args: argparse.Namespace) -> int:
+    from predzoo.data.batch import collate
+    from predzoo.data.dataset import CacheDataset
+    from predzoo.reports.plots import plot_sample
+    from predzoo.seeding import EVAL_EPOCH, step_generator
+
+    dataset = CacheDataset(args.cache)
+    bad = [i for i in args.index if not 0 <= i < len(dataset)]
+    if bad:
+        raise PredzooError(f"sample index {bad[0]} out of range: the cache holds {len(dataset)} samples")
+    model = None
+    if args.run is not None:
+        from predzoo.evaluation.report import load_model
+
+        model, _ = load_model(args.run)
+    args.out.mkdir(parents=True, exist_ok=True)
+    for i in args.index:
+        batch = collate([dataset[i]])
+        pred = model.predict(batch, generator=step_generator(0, EVAL_EPOCH, i)) if model is not None else None
+        path = plot_sample((batch, 0), pred, args.out / f"sample-{i}.png", title=f"sample {i}: {batch.tokens[0][:16]}…")
+        console.print(f"wrote {path}")
+    return 0
