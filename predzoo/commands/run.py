@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +23,8 @@ from predzoo.errors import PredzooError
 from predzoo.training.budgets import BUDGETS, budget
 from predzoo.training.config import RunConfig
 
-console = Console()
+#: wide enough for the metrics table when output goes to a file or a CI log
+console = Console(width=None if sys.stdout.isatty() else 160)
 #: columns of the printed table, in order
 TABLE_METRICS = (
     "minADE_1",
