@@ -13,7 +13,13 @@ from predzoo import __version__
 from predzoo.errors import PredzooError
 
 #: sub-command modules; each defines ``add_parser(subparsers)`` which sets ``func`` on its parser.
-COMMAND_MODULES = ("predzoo.commands.data", "predzoo.commands.plugins", "predzoo.commands.run", "predzoo.commands.evaluate", "predzoo.commands.leaderboard")
+COMMAND_MODULES = (
+    "predzoo.commands.data",
+    "predzoo.commands.plugins",
+    "predzoo.commands.run",
+    "predzoo.commands.evaluate",
+    "predzoo.commands.leaderboard",
+)
 
 err_console = Console(stderr=True)
 

@@ -40,11 +40,15 @@ class DataSource:
         return hashlib.sha256(f"{self.dataroot.resolve()}|{self.version}".encode()).hexdigest()[:10]
 
 
-def sumo_town(preset: str = "quick", seed: int = 0, progress: Callable[[str, float], None] | None = None) -> DataSource:
+def sumo_town(
+    preset: str = "quick", seed: int = 0, progress: Callable[[str, float], None] | None = None
+) -> DataSource:
     """The SUMO-town dataroot of ``preset`` (simulated on first use, then reused)."""
     from predzoo.data.sumo_town import synthesize
 
-    root = synthesize(data_home() / f"sumo-town-{preset}-seed{seed}", preset=preset, seed=seed, progress=progress)
+    root = synthesize(
+        data_home() / f"sumo-town-{preset}-seed{seed}", preset=preset, seed=seed, progress=progress
+    )
     return DataSource(Path(root), SUMO_VERSION)
 
 
@@ -64,5 +68,7 @@ def prepared(
     out = cache_dir(source, split, config)
     manifest = read_manifest(out) if out.exists() else None
     if not (manifest and manifest.get("complete")):
-        prepare(source.dataroot, source.version, split, out, config=config, workers=workers, progress=progress)
+        prepare(
+            source.dataroot, source.version, split, out, config=config, workers=workers, progress=progress
+        )
     return out

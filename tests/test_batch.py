@@ -32,7 +32,9 @@ def test_collate_pads_to_the_batch_maximum(samples):
         offsets = s.node_offsets()
         for n in range(s.num_nodes):
             k = s.node_lengths[n]
-            np.testing.assert_array_equal(batch.node_feats[i, n, :k].numpy(), s.node_poses[offsets[n] : offsets[n + 1]])
+            np.testing.assert_array_equal(
+                batch.node_feats[i, n, :k].numpy(), s.node_poses[offsets[n] : offsets[n + 1]]
+            )
             assert not batch.node_pose_mask[i, n, k:].any()
         assert not batch.node_feats[i, s.num_nodes :].any()
         assert not batch.agent_hist[i, s.num_agents :].any()

@@ -99,6 +99,8 @@ def show_command(args: argparse.Namespace) -> int:
     for i in args.index:
         batch = collate([dataset[i]])
         pred = model.predict(batch, generator=step_generator(0, EVAL_EPOCH, i)) if model is not None else None
-        path = plot_sample((batch, 0), pred, args.out / f"sample-{i}.png", title=f"sample {i}: {batch.tokens[0][:16]}…")
+        path = plot_sample(
+            (batch, 0), pred, args.out / f"sample-{i}.png", title=f"sample {i}: {batch.tokens[0][:16]}…"
+        )
         console.print(f"wrote {path}")
     return 0

@@ -61,7 +61,12 @@ def evaluate_run(
         base.update(constant_velocity(batch), batch)
         if i == 0:
             for j in range(min(PLOTS, batch.size)):
-                plot_sample((batch, j), pred, plots / f"sample-{j}.png", title=f"{batch.tokens[j][:8]}… {model.decoder.name}")
+                plot_sample(
+                    (batch, j),
+                    pred,
+                    plots / f"sample-{j}.png",
+                    title=f"{batch.tokens[j][:8]}… {model.decoder.name}",
+                )
         done += batch.size
         if progress:
             progress(done, len(dataset))

@@ -1,0 +1,121 @@
+"""``predzoo plugins``: what is registered, where it comes from, and how big each combination is."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+
+from predzoo.plugins import get_plugin_manager
+from predzoo.registry import list_components
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "plugins",
+        help="list registered decoders, graph layers and datasets",
+        description="List every registered component with the plugin and distribution that provides it.",
+    )
+    parser.add_argument("--json", action="store_true", help="print machine-readable JSON instead of a table")
+    parser.add_argument(
+        "--params", action="store_true", help="add parameter counts of every encoder x decoder preset pair"
+    )
+    parser.add_argument(
+        "--requirements", action="store_true", help="print dist==version for each third-party plugin and exit"
+    )
+    parser.add_argument("--registry", default=None, help="registry.toml to read presets from (for --params)")
+    parser.set_defaults(func=run)
+
+
+def component_rows() -> list[dict[str, Any]]:
+    """One dict per component (and per plugin that failed to load), sorted by kind, then name."""
+    pm = get_plugin_manager(strict=False)
+    rows = [
+        {
+            "name": c.name,
+            "kind": c.kind,
+            "distribution": c.plugin.distribution,
+            "version": c.plugin.version,
+            "module": c.cls.__module__,
+            "class": c.cls.__qualname__,
+            "plugin": c.plugin.name,
+            "builtin": c.plugin.builtin,
+            "error": None,
+        }
+        for c in list_components(pm=pm)
+    ]
+    rows += [
+        {
+            "name": f.name,
+            "kind": "failed",
+            "distribution": f.distribution,
+            "version": f.version,
+            "module": f.module,
+            "class": None,
+            "plugin": f.name,
+            "builtin": f.builtin,
+            "error": f.error,
+        }
+        for f in pm.failures
+    ]
+    return rows
+
+
+def parameter_counts(registry: str | None = None) -> dict[str, dict[str, int | str]]:
+    """``{encoder preset: {decoder preset: trainable parameters}}``; a failing build gives its error."""
+    from predzoo.errors import PredzooError
+    from predzoo.model import Predictor
+    from predzoo.presets import load_presets
+
+    presets = load_presets(registry)
+    counts: dict[str, dict[str, int | str]] = {}
+    for enc in presets.encoders:
+        counts[enc] = {}
+        for dec in presets.decoders:
+            try:
+                counts[enc][dec] = Predictor.from_presets(enc, dec, registry=presets).num_parameters()
+            except (PredzooError, ValueError, TypeError) as exc:
+                counts[enc][dec] = f"error: {exc}"
+    return counts
+
+
+def run(args: argparse.Namespace) -> int:
+    rows = component_rows()
+    if args.requirements:
+        seen = sorted(
+            {(r["distribution"], r["version"]) for r in rows if not r["builtin"] and r["distribution"]}
+        )
+        for dist, version in seen:
+            print(f"{dist}=={version}")
+        return 0
+    params = parameter_counts(args.registry) if args.params else None
+    if args.json:
+        print(json.dumps({"components": rows, **({"parameters": params} if params else {})}, indent=2))
+        return 0
+    console = Console()
+    table = Table(title="predzoo plugins")
+    for column in ("Name", "Kind", "Distribution", "Version", "Module"):
+        table.add_column(column)
+    for r in rows:
+        if r["error"]:
+            table.add_row(
+                r["name"], "failed", r["distribution"] or "", r["version"] or "", r["error"], style="red"
+            )
+        else:
+            kind = r["kind"].replace("_", " ")
+            table.add_row(r["name"], kind, r["distribution"] or "", r["version"] or "", r["module"])
+    console.print(table)
+    if params:
+        decoders = list(next(iter(params.values())))
+        ptable = Table(title="trainable parameters (encoder preset x decoder preset)")
+        ptable.add_column("encoder")
+        for dec in decoders:
+            ptable.add_column(dec, justify="right")
+        for enc, by_dec in params.items():
+            cells = [f"{v:,}" if isinstance(v, int) else f"[red]{v}[/]" for v in by_dec.values()]
+            ptable.add_row(enc, *cells)
+        console.print(ptable)
+    return 0

@@ -1,0 +1,120 @@
+"""Base classes that plugins subclass: :class:`Decoder` and :class:`GraphLayer`.
+
+A plugin class declares ``name`` (its lower-snake-case key in the registry, the CLI and ``registry.toml``)
+and ``Config`` (a frozen dataclass holding the paper's defaults). Presets and overrides are checked
+against ``Config``'s fields, so a plugin never parses options itself.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import torch
+from torch import Tensor, nn
+
+from predzoo.errors import PluginError
+from predzoo.model.types import EncoderOutput, Prediction, Targets
+from predzoo.options import build_config, config_dict
+
+
+@dataclass(frozen=True)
+class NoConfig:
+    """The config of a plugin without options."""
+
+
+@dataclass(frozen=True)
+class EncoderDims:
+    """Sizes of the encoder output a decoder is built for."""
+
+    motion: int = 32
+    node: int = 32
+
+
+class Configurable:
+    name: ClassVar[str] = ""
+    Config: ClassVar[type] = NoConfig
+
+    @classmethod
+    def make_config(cls, config: Any = None, **options: Any) -> Any:
+        """``config`` (an instance of ``Config``) or ``Config`` built from ``options``, checked."""
+        where = f"{cls.kind()} '{cls.name}'"
+        if config is None:
+            return build_config(cls.Config, options, where)
+        if not isinstance(config, cls.Config):
+            raise PluginError(f"{where}: expected a {cls.Config.__name__}, got {type(config).__name__}")
+        if options:
+            return build_config(cls.Config, {**config_dict(config), **options}, where)
+        return config
+
+    @classmethod
+    def kind(cls) -> str:
+        return "plugin"
+
+
+class Decoder(Configurable, nn.Module):
+    """A prediction head: turns an :class:`EncoderOutput` into a :class:`Prediction` and scores it.
+
+    Contract:
+
+    * ``forward(enc, targets=None, *, generator=None)`` returns a :class:`Prediction`. ``targets`` is given
+      only for teacher forcing (the pre-training stage decodes along the ground-truth traversal or goal);
+      a decoder without such a mode ignores it. All sampling draws from ``generator`` when given.
+    * ``loss(pred, targets)`` returns named scalar terms plus ``"total"``, the one to back-propagate.
+
+    Shapes: see :mod:`predzoo.model.types`.
+    """
+
+    #: whether ``forward`` uses ``targets`` for teacher forcing (a pre-training stage makes sense).
+    teacher_forced: ClassVar[bool] = False
+
+    def __init__(self, config: Any = None, dims: EncoderDims | None = None) -> None:
+        super().__init__()
+        self.config = self.make_config(config)
+        self.dims = dims or EncoderDims()
+
+    @classmethod
+    def kind(cls) -> str:
+        return "decoder"
+
+    def forward(
+        self, enc: EncoderOutput, targets: Targets | None = None, *, generator: torch.Generator | None = None
+    ) -> Prediction:
+        raise NotImplementedError(f"{type(self).__name__}.forward")
+
+    def loss(self, pred: Prediction, targets: Targets) -> dict[str, Tensor]:
+        raise NotImplementedError(f"{type(self).__name__}.loss")
+
+    def extra_repr(self) -> str:
+        return ", ".join(f"{k}={v!r}" for k, v in config_dict(self.config).items())
+
+
+class GraphLayer(Configurable, nn.Module):
+    """One message-passing layer of the encoder's graph-layer slot, PyG style.
+
+    Called as ``forward(x, edge_index)`` on the batch's real nodes only (one disconnected graph, as in
+    torch-geometric batching); it keeps the feature size.
+
+    Shapes:
+        - **input:** node features ``(N, D)``, edge indices ``(2, E)`` (undirected, no self loops)
+        - **output:** node features ``(N, D)``
+    """
+
+    def __init__(self, channels: int, config: Any = None) -> None:
+        super().__init__()
+        self.channels = channels
+        self.config = self.make_config(config)
+
+    @classmethod
+    def kind(cls) -> str:
+        return "graph layer"
+
+    def forward(self, x: Tensor, edge_index: Tensor) -> Tensor:
+        raise NotImplementedError(f"{type(self).__name__}.forward")
+
+    def reset_parameters(self) -> None:
+        """Re-initialise the learnable parameters (called at the end of ``__init__``)."""
+
+    def __repr__(self) -> str:
+        opts = "".join(f", {k}={v!r}" for k, v in config_dict(self.config).items())
+        return f"{type(self).__name__}({self.channels}, {self.channels}{opts})"

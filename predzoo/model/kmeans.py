@@ -1,0 +1,119 @@
+"""Batched K-means in torch: every batch element at once, on the samples' device, seeded.
+
+The public reference runs scikit-learn on the CPU once per batch element (through ray); here one tensor
+program clusters ``(B, S, D)`` points: k-means++ seeding drawn from a ``torch.Generator``, then a fixed
+number of Lloyd iterations, stopping early only at a fixed point (when no assignment changes, so the
+result is exactly that of running them all).
+An emptied cluster is re-seeded at the point farthest from its centre, as scikit-learn does.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from predzoo.model.layers import sample_categorical
+
+
+@dataclass
+class KMeansResult:
+    #: (B, S) int64 cluster of each point.
+    labels: Tensor
+    #: (B, K, D) cluster means (a cluster left empty keeps its last centre).
+    centres: Tensor
+    #: (B, K) int64 points per cluster.
+    counts: Tensor
+    #: (B,) sum of squared distances of the points to their centres.
+    inertia: Tensor
+
+
+def _assign(x: Tensor, x_sq: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
+    """Nearest centre of each point and its squared distance: ``(B, S)`` labels and distances."""
+    # ||x||² is common to every centre, so the argmin needs only ||c||² − 2 x·c
+    score = torch.baddbmm((c * c).sum(-1).unsqueeze(1), x, c.transpose(1, 2), alpha=-2.0)  # (B, S, K)
+    best, labels = score.min(-1)
+    return labels, (best + x_sq).clamp_min(0.0)
+
+
+def _means(x: Tensor, labels: Tensor, k: int, fallback: Tensor) -> tuple[Tensor, Tensor]:
+    """Per-cluster means (differentiable in ``x``) and counts; empty clusters take ``fallback``."""
+    b, s, _ = x.shape
+    member = x.new_zeros(b, k, s).scatter_(1, labels.unsqueeze(1), 1.0)  # (B, K, S) one-hot
+    counts = member.sum(-1)
+    means = torch.bmm(member, x) / counts.clamp_min(1.0).unsqueeze(-1)
+    return torch.where(counts.unsqueeze(-1) > 0, means, fallback), counts
+
+
+def kmeans_plusplus(x: Tensor, k: int, generator: torch.Generator | None = None) -> Tensor:
+    """Greedy k-means++ seeding (Arthur & Vassilvitskii, 2007; scikit-learn's variant): ``(B, K, D)``.
+
+    Each new centre is the best of ``2 + ln K`` candidates drawn with probability ∝ D(x)², the one that
+    lowers the potential most, which avoids most of plain k-means++'s bad seeds.
+    """
+    b, s, _ = x.shape
+    trials = 2 + int(math.log(k))
+    rows = torch.arange(b, device=x.device)
+    x_sq = (x * x).sum(-1)
+
+    def sq_dist(c: Tensor) -> Tensor:  # (B, L, S) squared distances to L centres per batch element
+        cross = torch.bmm(c, x.transpose(1, 2))
+        return (x_sq.unsqueeze(1) - 2.0 * cross + (c * c).sum(-1, keepdim=True)).clamp_min(0.0)
+
+    first = sample_categorical(torch.ones(b, s, device=x.device), generator=generator)
+    centres = [x[rows, first]]
+    best = sq_dist(centres[0][:, None]).squeeze(1)  # (B, S)
+    for _ in range(1, k):
+        # all-duplicate data leaves no mass: fall back to a uniform draw
+        weights = torch.where(best.sum(-1, keepdim=True) > 0, best, torch.ones_like(best))
+        cand = sample_categorical(weights, trials, generator)  # (B, L)
+        cand_x = x[rows[:, None], cand]  # (B, L, D)
+        new_best = torch.minimum(best.unsqueeze(1), sq_dist(cand_x))  # (B, L, S)
+        pick = new_best.sum(-1).argmin(-1)  # (B,)
+        centres.append(cand_x[rows, pick])
+        best = new_best[rows, pick]
+    return torch.stack(centres, 1)
+
+
+@torch.no_grad()
+def batched_kmeans(
+    x: Tensor, k: int, iters: int = 20, generator: torch.Generator | None = None
+) -> KMeansResult:
+    """Cluster each batch element's points into ``k`` groups.
+
+    :param x: ``(B, S, D)`` points (detached internally; gradients are for the caller's own means).
+    :param k: number of clusters; must not exceed ``S``.
+    :param iters: at most this many Lloyd iterations after k-means++ seeding.
+    :param generator: source of the seeding draws, for reproducible clusters.
+    """
+    x = x.detach()
+    b, s, d = x.shape
+    if k > s:
+        raise ValueError(f"batched_kmeans: k={k} clusters need at least as many points, got {s}")
+    centres = kmeans_plusplus(x, k, generator)
+    rows = torch.arange(b, device=x.device)
+    x_sq = (x * x).sum(-1)
+    previous = None
+    for _ in range(iters):
+        labels, dist = _assign(x, x_sq, centres)
+        if previous is not None and torch.equal(labels, previous):
+            break  # a fixed point: further iterations would change nothing
+        centres, counts = _means(x, labels, k, centres)
+        empty = counts == 0
+        previous = labels
+        if bool(empty.any()):  # rare: re-seed each empty cluster at one of the points farthest from theirs
+            far = dist.topk(k, dim=-1).indices  # (B, K)
+            rank = (empty.long().cumsum(-1) - 1).clamp_min(0)
+            centres = torch.where(empty.unsqueeze(-1), x[rows[:, None], far.gather(-1, rank)], centres)
+            previous = None
+    labels, dist = _assign(x, x_sq, centres)
+    centres, counts = _means(x, labels, k, centres)
+    inertia = ((x - centres.gather(1, labels[..., None].expand(b, s, d))) ** 2).sum((1, 2))
+    return KMeansResult(labels=labels, centres=centres, counts=counts.long(), inertia=inertia)
+
+
+def cluster_means(samples: Tensor, labels: Tensor, k: int, fallback: Tensor) -> tuple[Tensor, Tensor]:
+    """Differentiable means of ``samples`` (B, S, D) per cluster; empty clusters take ``fallback``."""
+    return _means(samples, labels, k, fallback.to(samples.dtype))

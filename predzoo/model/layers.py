@@ -1,0 +1,296 @@
+"""Small building blocks shared by the encoder and the decoders.
+
+The masking helpers exist because the public reference adds float 0/1 masks to logits and lets rows
+with no valid entry become NaN; here every mask is boolean and an empty row yields exact zeros.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+
+def masked_softmax(logits: Tensor, mask: Tensor, dim: int = -1) -> Tensor:
+    """Softmax over the entries where ``mask`` is True; all-masked rows give all zeros (not NaN).
+
+    Masked entries get exactly zero weight and zero gradient, so whatever they hold has no influence.
+    """
+    logits = logits.masked_fill(~mask, float("-inf"))
+    peak = logits.amax(dim, keepdim=True).detach()
+    peak = torch.where(torch.isfinite(peak), peak, torch.zeros_like(peak))
+    weights = torch.exp(logits - peak)  # exp(-inf) == 0 at masked entries
+    total = weights.sum(dim, keepdim=True)  # >= 1 wherever a row has a valid entry
+    return weights / torch.where(total > 0, total, torch.ones_like(total))
+
+
+def masked_log_softmax(logits: Tensor, mask: Tensor, dim: int = -1) -> Tensor:
+    """Log-softmax over the entries where ``mask`` is True: −inf at masked entries, never NaN (a fully
+    masked row is all −inf), and no gradient reaches masked entries."""
+    peak = logits.masked_fill(~mask, float("-inf")).amax(dim, keepdim=True).detach()
+    peak = torch.where(torch.isfinite(peak), peak, torch.zeros_like(peak))
+    shifted = (logits - peak).masked_fill(~mask, float("-inf"))
+    total = shifted.exp().sum(dim, keepdim=True)
+    return shifted - torch.where(total > 0, total, torch.ones_like(total)).log()
+
+
+def segment_log_softmax(x: Tensor, index: Tensor, num_segments: int) -> Tensor:
+    """Log-softmax of ``x`` (E,) within the groups given by ``index`` (E,), e.g. a node's out-edges."""
+    peak = torch.full((num_segments,), float("-inf"), dtype=x.dtype, device=x.device)
+    peak = peak.scatter_reduce(0, index, x.detach(), reduce="amax", include_self=True)
+    shifted = x - peak[index]
+    total = torch.zeros(num_segments, dtype=x.dtype, device=x.device).index_add(0, index, shifted.exp())
+    return shifted - total.clamp_min(torch.finfo(x.dtype).tiny).log()[index]
+
+
+def random_like(
+    kind: str, shape: tuple[int, ...], like: Tensor, generator: torch.Generator | None = None
+) -> Tensor:
+    """``torch.rand`` (``kind="uniform"``) or ``torch.randn`` (``"normal"``) on ``like``'s device and dtype.
+
+    The draw happens on the generator's own device, so a CPU generator (what a seeded training loop
+    usually holds) gives the same numbers whether the model runs on the CPU or a GPU.
+    """
+    draw = torch.rand if kind == "uniform" else torch.randn
+    device = generator.device if generator is not None else like.device
+    out = draw(shape, generator=generator, device=device, dtype=like.dtype)
+    return out.to(like.device, non_blocking=True)
+
+
+def sample_from_cdf(
+    cdf: Tensor, num_samples: int | None = None, generator: torch.Generator | None = None
+) -> Tensor:
+    """Inverse-CDF draws from running sums ``cdf`` (..., C) of non-negative weights.
+
+    :param num_samples: draws per row; ``None`` for one draw without the trailing dim.
+    :returns: ``(..., num_samples)`` or ``(...)`` int64 indices. A zero-weight entry is never drawn; a row
+        of zeros returns an arbitrary valid index (callers mask such rows).
+    """
+    n = 1 if num_samples is None else num_samples
+    total = cdf[..., -1:]
+    u = random_like("uniform", (*cdf.shape[:-1], n), cdf, generator) * total
+    u = torch.minimum(u, torch.nextafter(total, torch.zeros_like(total)))  # keep u < total after rounding
+    if cdf.shape[-1] <= 16 and n == 1:  # a few outgoing edges: counting beats a binary search
+        idx = (cdf <= u).sum(-1, keepdim=True)
+    else:
+        idx = torch.searchsorted(cdf.contiguous(), u.contiguous(), right=True)
+    idx = idx.clamp_max(cdf.shape[-1] - 1)
+    return idx.squeeze(-1) if num_samples is None else idx
+
+
+def sample_categorical(
+    probs: Tensor, num_samples: int | None = None, generator: torch.Generator | None = None
+) -> Tensor:
+    """Draw indices from unnormalised, non-negative weights ``probs`` (..., C) over the last dim.
+
+    See :func:`sample_from_cdf`; a zero-weight entry is never drawn.
+    """
+    return sample_from_cdf(probs.cumsum(-1), num_samples, generator)
+
+
+def unique_rows(x: Tensor) -> tuple[Tensor, Tensor]:
+    """Distinct rows of a small-valued int64 matrix and the inverse index, without ``unique(dim=0)``.
+
+    Values (all ≥ −1) are bit-packed into as few int64 words per row as they fit, then the words are
+    sorted lexicographically by stable argsorts; exact, and far faster than ``torch.unique(dim=0)``, which
+    compares rows one by one on the CPU.
+
+    :param x: ``(R, C)`` int64, values ≥ −1.
+    :returns: ``(U, C)`` distinct rows (in lexicographic order of the packed words) and ``(R,)`` indices
+        into them.
+    """
+    r, c = x.shape
+    v = x + 1
+    bits = max(1, int(v.max()).bit_length()) if r else 1
+    per_word = max(1, 63 // bits)
+    words = []
+    for start in range(0, c, per_word):
+        key = torch.zeros(r, dtype=torch.long, device=x.device)
+        for j in range(start, min(c, start + per_word)):
+            key = (key << bits) | v[:, j]
+        words.append(key)
+    order = torch.arange(r, device=x.device)
+    for key in reversed(words):
+        order = order[torch.argsort(key[order], stable=True)]
+    packed = torch.stack(words, -1)[order]
+    new = torch.ones(r, dtype=torch.bool, device=x.device)
+    new[1:] = (packed[1:] != packed[:-1]).any(-1)
+    group = new.long().cumsum(0) - 1
+    inverse = torch.empty_like(group).scatter_(0, order, group)
+    return x[order[new]], inverse
+
+
+def sinusoidal_positions(length: int, dim: int, device: torch.device | None = None) -> Tensor:
+    """``(length, dim)`` fixed sine/cosine position codes (Vaswani et al., 2017): order along a path."""
+    pos = torch.arange(length, dtype=torch.float32, device=device)[:, None]
+    freq = torch.exp(torch.arange(0, dim, 2, dtype=torch.float32, device=device) * (-math.log(10000.0) / dim))
+    out = torch.zeros(length, dim, device=device)
+    out[:, 0::2] = torch.sin(pos * freq)
+    out[:, 1::2] = torch.cos(pos * freq)[:, : dim // 2]
+    return out
+
+
+class ConcatLinear(nn.Module):
+    """``Linear(concat(x_1, ..., x_n))`` without materialising the concatenation.
+
+    The weight is split by input so each part can be projected at its own granularity (per batch element,
+    per node, per sample) and the results broadcast-added: the same parameters and result as one
+    ``nn.Linear(sum(in_dims), out_dim)``, at a fraction of the cost when parts repeat.
+
+    Shapes:
+        - **input:** parts ``(*, d_i)``, broadcastable against each other
+        - **output:** ``(*, out_dim)``
+    """
+
+    def __init__(self, in_dims: Sequence[int], out_dim: int) -> None:
+        super().__init__()
+        self.in_dims = tuple(int(d) for d in in_dims)
+        self.linear = nn.Linear(sum(self.in_dims), out_dim)
+        self._starts = [sum(self.in_dims[:i]) for i in range(len(self.in_dims))]
+
+    def project(self, i: int, x: Tensor) -> Tensor:
+        """Part ``i``'s share of the output, without bias."""
+        start = self._starts[i]
+        return x @ self.linear.weight[:, start : start + self.in_dims[i]].T
+
+    def forward(self, *parts: Tensor) -> Tensor:
+        if len(parts) != len(self.in_dims):
+            raise ValueError(f"{self!r} takes {len(self.in_dims)} inputs, got {len(parts)}")
+        out = self.linear.bias
+        for i, part in enumerate(parts):
+            out = out + self.project(i, part)
+        return out
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({'+'.join(map(str, self.in_dims))}, {self.linear.out_features})"
+
+
+class ConcatMLP(nn.Module):
+    """MLP on concatenated inputs, LeakyReLU between layers, none after the last.
+
+    ``head`` is a :class:`ConcatLinear`; callers that precompute its parts finish with :meth:`tail_from`.
+
+    Shapes:
+        - **input:** parts ``(*, d_i)``
+        - **output:** ``(*, dims[-1])``
+    """
+
+    def __init__(self, in_dims: Sequence[int], dims: Sequence[int]) -> None:
+        super().__init__()
+        self.head = ConcatLinear(in_dims, dims[0])
+        layers: list[nn.Module] = []
+        for a, b in itertools.pairwise(dims):
+            layers += [nn.LeakyReLU(), nn.Linear(a, b)]
+        self.tail = nn.Sequential(*layers)
+
+    def tail_from(self, pre: Tensor) -> Tensor:
+        """The rest of the MLP from the head's pre-activation (sum of projected parts plus bias)."""
+        return self.tail(pre) if len(self.tail) else pre
+
+    def forward(self, *parts: Tensor) -> Tensor:
+        return self.tail_from(self.head(*parts))
+
+
+def scaled_dot_attention(q: Tensor, k: Tensor, v: Tensor, mask: Tensor) -> Tensor:
+    """Scaled dot-product attention with a boolean key mask; a query with no valid key gets zeros.
+
+    Shapes:
+        - **q:** ``(*, Lq, d)``, **k:** ``(*, Lk, d)``, **v:** ``(*, Lk, dv)``
+        - **mask:** broadcastable to ``(*, Lq, Lk)``, True where the key may be attended
+        - **output:** ``(*, Lq, dv)``
+    """
+    scores = (q @ k.transpose(-1, -2)) / math.sqrt(q.shape[-1])
+    weights = masked_softmax(scores, mask.expand_as(scores))
+    return weights @ v.masked_fill(~mask.expand_as(scores).any(-2).unsqueeze(-1), 0.0)
+
+
+class AttentionPool(nn.Module):
+    """Multi-head attention of one query per row over a masked set of keys (Vaswani et al., 2017).
+
+    Used for the decoders' context vector C: the query projects h_motion, keys and values project node
+    encodings (all nodes of the graph, or the nodes along one traversal). A row with no valid key gets
+    C = 0. Heads are small (128 / 32 = 4 dims), so scores are formed elementwise rather than with
+    thousands of tiny matrix products.
+
+    Args:
+        query_dim: size of the query input (h_motion, 32).
+        key_dim: size of the key/value inputs (node encodings, 32).
+        embed_dim: size of C (128 in PGP).
+        num_heads: parallel heads (32 in PGP), each of size ``embed_dim // num_heads``.
+
+    Shapes:
+        - **query:** ``(R, query_dim)``, **keys:** ``(R, M, key_dim)``, **mask:** ``(R, M)`` bool
+        - **output:** ``(R, embed_dim)``
+    """
+
+    def __init__(self, query_dim: int, key_dim: int, embed_dim: int = 128, num_heads: int = 32) -> None:
+        super().__init__()
+        if embed_dim % num_heads:
+            raise ValueError(
+                f"AttentionPool: embed_dim {embed_dim} is not divisible by num_heads {num_heads}"
+            )
+        self.embed_dim, self.num_heads = embed_dim, num_heads
+        self.head_dim = embed_dim // num_heads
+        self.q_proj = nn.Linear(query_dim, embed_dim)
+        self.k_proj = nn.Linear(key_dim, embed_dim)
+        self.v_proj = nn.Linear(key_dim, embed_dim)
+        self.out_proj = nn.Linear(embed_dim, embed_dim)
+
+    def _heads(self, x: Tensor) -> Tensor:
+        return x.view(*x.shape[:-1], self.num_heads, self.head_dim)
+
+    def _finish(self, weights: Tensor, values: Tensor, mask: Tensor, extra: Tensor | None = None) -> Tensor:
+        """``weights`` (R, M, h) × ``values`` (R, M, h, d) (+ ``extra`` (R, h, d)) → output projection;
+        zero for rows without a valid key."""
+        ctx = (weights.unsqueeze(-1) * values).sum(1)
+        if extra is not None:
+            ctx = ctx + extra
+        return self.out_proj(ctx.flatten(1)) * mask.any(-1, keepdim=True)
+
+    def forward(self, query: Tensor, keys: Tensor, mask: Tensor) -> Tensor:
+        q = self._heads(self.q_proj(query)).unsqueeze(1)  # (R, 1, h, d)
+        scores = (self._heads(self.k_proj(keys)) * q).sum(-1) / math.sqrt(self.head_dim)  # (R, M, h)
+        weights = masked_softmax(scores, mask.unsqueeze(-1).expand_as(scores), dim=1)
+        return self._finish(weights, self._heads(self.v_proj(keys)), mask)
+
+    def along_paths(
+        self, query: Tensor, nodes: Tensor, paths: Tensor, owner: Tensor, positions: Tensor | None = None
+    ) -> Tensor:
+        """Attention of each path's owner's query over the nodes along the path.
+
+        Keys and values are ``W(h_node + p_t)``, ``p_t`` an optional code for the position along the path.
+        Since the query depends only on the batch element, the per-head scores ``q · W_k h_node`` are
+        computed once per node and gathered, instead of projecting every (path, position) pair.
+
+        :param query: ``(B, query_dim)``; :param nodes: ``(B, N, key_dim)``.
+        :param paths: ``(P, H)`` node indices within the owner's graph, −1 for none.
+        :param owner: ``(P,)`` batch element of each path. :param positions: ``(H, key_dim)`` or ``None``.
+        :returns: ``(P, embed_dim)``; zero for a path without nodes.
+        """
+        b, n, _ = nodes.shape
+        p, h = paths.shape
+        mask = paths >= 0
+        flat = (owner[:, None] * n + paths.clamp_min(0)).reshape(-1)
+        q = self._heads(self.q_proj(query))  # (B, heads, d)
+        scale = 1.0 / math.sqrt(self.head_dim)
+        node_scores = (self._heads(self.k_proj(nodes)) * q.unsqueeze(1)).sum(-1) * scale  # (B, N, heads)
+        scores = node_scores.reshape(b * n, -1).index_select(0, flat).view(p, h, -1)
+        values = self._heads(self.v_proj(nodes)).reshape(b * n, -1).index_select(0, flat)
+        values = self._heads(values.view(p, h, -1))  # (P, H, heads, d)
+        if positions is None:
+            weights = masked_softmax(scores, mask.unsqueeze(-1).expand_as(scores), dim=1)
+            return self._finish(weights, values, mask)
+        pos_keys = self._heads(positions[:h] @ self.k_proj.weight.T)  # (H, heads, d)
+        pos_scores = torch.einsum("thd,bhd->bth", pos_keys, q) * scale  # (B, H, heads)
+        weights = masked_softmax(
+            scores + pos_scores.index_select(0, owner), mask.unsqueeze(-1).expand_as(scores), dim=1
+        )
+        # Σ_t w_t W_v(h_t + p_t) = Σ_t w_t W_v h_t + Σ_t w_t W_v p_t: the second term is one small product
+        pos_values = self._heads(positions[:h] @ self.v_proj.weight.T)  # (H, heads, d)
+        return self._finish(weights, values, mask, torch.einsum("pth,thd->phd", weights, pos_values))
+
+    def extra_repr(self) -> str:
+        return f"embed_dim={self.embed_dim}, num_heads={self.num_heads}"
