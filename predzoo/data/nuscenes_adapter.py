@@ -28,26 +28,12 @@ from nuscenes.prediction import PredictHelper
 from predzoo.config import SceneConfig
 from predzoo.data.annotations import PEDESTRIAN, AnnotationIndex
 from predzoo.data.lane_graph import MapLaneGraph
+from predzoo.data.nuscenes_writer import TABLES
 from predzoo.errors import DatarootError
 from predzoo.geometry import wrap_angle
 from predzoo.schema import END, SceneSample
 
 SPLITS = ("mini_train", "mini_val", "train", "train_val", "val")
-TABLES = (
-    "category",
-    "attribute",
-    "visibility",
-    "instance",
-    "sensor",
-    "calibrated_sensor",
-    "ego_pose",
-    "log",
-    "scene",
-    "sample",
-    "sample_data",
-    "sample_annotation",
-    "map",
-)
 
 
 class SkipSample(Exception):

@@ -802,7 +802,7 @@ def write_dataroot(
                 raise ValueError(f"prediction target ({key!r}, {frame}) of scene {name!r} has no annotation")
             prediction_scenes[name].append(f"{instance_token(name, key)}_{sample_token(name, frame)}")
 
-    tables: dict[str, list] = {t: [] for t in _TABLES}
+    tables: dict[str, list] = {t: [] for t in TABLES}
     tables["category"] = [
         {"token": category_token(c), "name": c, "description": f"nuScenes category {c}"} for c in CATEGORIES
     ]
@@ -839,7 +839,7 @@ def write_dataroot(
     tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.partial-", dir=root.parent))
     try:
         (tmp / version).mkdir()
-        for table in _TABLES:
+        for table in TABLES:
             _dump(tmp / version / f"{table}.json", tables[table])
         (tmp / "maps" / "expansion").mkdir(parents=True)
         (tmp / "maps" / "prediction").mkdir()
@@ -862,7 +862,8 @@ def write_dataroot(
     return root / version
 
 
-_TABLES = (
+#: the 13 tables ``NuScenes(...)`` loads from ``<dataroot>/<version>/``
+TABLES = (
     "category",
     "attribute",
     "visibility",

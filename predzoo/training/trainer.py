@@ -97,7 +97,8 @@ def build_model(run: RunConfig) -> Predictor:
 
     options = dict(run.decoder_options)
     if run.num_samples:
-        plugin = load_presets().decoder(run.decoder).plugin
+        presets = load_presets()
+        plugin = presets.decoder(run.decoder).plugin if run.decoder in presets.decoders else run.decoder
         if "num_samples" in {f.name for f in dataclasses.fields(get_decoder_cls(plugin).Config)}:
             options.setdefault("num_samples", run.num_samples)
     torch.manual_seed(run.seed)

@@ -1,0 +1,201 @@
+"""``predzoo leaderboard``: train and score every registered combination and write the paper's tables.
+
+Reads the tables and rows of ``registry.toml`` (plus the rows plugins add) and trains each distinct
+encoder × decoder × seed once, on the same data, budget and seeds, each in its own worker process.
+Writes, into ``--out`` (default ``leaderboard/``): ``leaderboard.md`` (every table, the paper's findings
+checked on this data, failed runs, every run), ``tables/<table>.md`` and ``.csv``, ``plots/<table>.png``,
+``findings.json``, ``runs.json`` and ``runs/<run>/`` (checkpoints, ``metrics.json``, logs).
+
+Rerunning the same command trains only what has not finished: finished runs are reused, a run that
+was killed continues from its ``last.pt``, and failed runs are tried again.
+
+Examples::
+
+    predzoo leaderboard                                  # SUMO-town quick, budget quick, every table
+    predzoo leaderboard --tables encoder,decoder --seeds 3 --jobs 2
+    predzoo leaderboard --shard 1/4 --out lb-1           # on four machines, then:
+    predzoo leaderboard --merge lb-1 lb-2 lb-3 lb-4 --out leaderboard
+    # the paper's setting: real nuScenes (prediction-challenge splits) and a GPU
+    predzoo leaderboard --dataroot /data/nuscenes --version v1.0-trainval --budget paper --device cuda --seeds 3
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.markdown import Markdown
+
+from predzoo.commands.data import progress_bar
+from predzoo.errors import PredzooError
+from predzoo.training.budgets import BUDGETS
+
+console = Console()
+
+#: ``--flag`` → RunConfig field, set on top of the budget
+OVERRIDES = ("pretrain_epochs", "finetune_epochs", "num_samples", "batch_size", "train_limit", "val_limit")
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "leaderboard",
+        help="train and score every registered combination; write the paper's Tables 2–5",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--tables",
+        default="all",
+        help="comma-separated: all, encoder (Table 2), decoder (Table 3), diversity (Tables 4, 5), "
+        "decoders (every registered decoder with gat2), or table names of registry.toml (default all)",
+    )
+    p.add_argument("--preset", default="quick", help="SUMO-town preset when no --dataroot (quick, full)")
+    p.add_argument(
+        "--budget",
+        default="quick",
+        choices=sorted(BUDGETS),
+        help="training budget: tiny (smoke test), quick (2 CPU cores), full (workstation), "
+        "paper (the paper's schedule, for real nuScenes on a GPU); default quick",
+    )
+    p.add_argument("--seeds", type=int, default=1, help="seeds per combination; tables show mean ± std")
+    p.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
+    p.add_argument("--jobs", type=int, default=1, help="runs trained at once, each in its own process")
+    p.add_argument("--shard", default="1/1", help="run only shard i of n (i/n) of the runs; see --merge")
+    p.add_argument(
+        "--out", type=Path, default=Path("leaderboard"), help="output folder (default leaderboard/)"
+    )
+    p.add_argument(
+        "--merge",
+        type=Path,
+        nargs="+",
+        default=None,
+        metavar="DIR",
+        help="join the outputs of several shards into --out and write the tables (trains nothing)",
+    )
+    p.add_argument(
+        "--dataroot", type=Path, default=None, help="nuScenes-format dataroot (default: SUMO-town)"
+    )
+    p.add_argument("--version", default="v1.0-trainval", help="table version under --dataroot")
+    p.add_argument(
+        "--splits",
+        default="train,train_val,val",
+        help="train, model-selection and test splits, comma-separated (default train,train_val,val)",
+    )
+    p.add_argument(
+        "--registry",
+        type=Path,
+        default=None,
+        help="registry.toml to read (default: $PREDZOO_REGISTRY, ./registry.toml)",
+    )
+    p.add_argument("--device", default="cpu", help="torch device of every run (cpu, cuda)")
+    p.add_argument("--workers", type=int, default=2, help="processes for cache preparation")
+    p.add_argument(
+        "--dry-run", action="store_true", help="list the runs (and which are finished), train nothing"
+    )
+    g = p.add_argument_group("overrides of the budget (RunConfig fields)")
+    for name in OVERRIDES:
+        g.add_argument(f"--{name.replace('_', '-')}", type=int, default=None, dest=name)
+    p.set_defaults(func=leaderboard_command)
+
+
+def _source(args: argparse.Namespace) -> tuple[Any, str | None]:
+    from predzoo import pipeline
+
+    if args.dataroot is None:
+        with progress_bar() as bar:
+            task = bar.add_task("SUMO-town", total=1.0)
+            source = pipeline.sumo_town(
+                args.preset,
+                0,
+                progress=lambda stage, f: bar.update(task, completed=f, description=f"SUMO-town: {stage}"),
+            )
+        return source, args.preset
+    names = args.splits.split(",")
+    if len(names) != 3:
+        raise PredzooError(f"--splits needs three comma-separated split names, got {args.splits!r}")
+    if not args.dataroot.exists():
+        raise PredzooError(f"--dataroot {args.dataroot} does not exist")
+    return pipeline.DataSource(args.dataroot, args.version, *names), None
+
+
+def _summary(out: Path, records: list[Any], written: dict[str, Path]) -> int:
+    from predzoo.leaderboard.runner import DONE, ELSEWHERE, FAILED
+
+    failed = [r for r in records if r.state == FAILED]
+    done = sum(r.state == DONE for r in records)
+    text = (out / "leaderboard.md").read_text().split("## Failed runs")[0].split("## Runs")[0]
+    console.print(Markdown(text))
+    for r in failed:
+        console.print(f"[bold red]failed[/] {r.name}: {r.error}", soft_wrap=True, highlight=False)
+    elsewhere = sum(r.state == ELSEWHERE for r in records)
+    note = f", {elsewhere} in other shards" if elsewhere else ""
+    console.print(f"{done} done, {len(failed)} failed{note}; report: {written['leaderboard.md']}")
+    return 1 if failed else 0
+
+
+def leaderboard_command(args: argparse.Namespace) -> int:
+    from predzoo.leaderboard import (
+        DataSpec,
+        Runner,
+        build_plan,
+        merge,
+        parse_shard,
+        prepare_caches,
+        write_report,
+    )
+    from predzoo.leaderboard.runner import finished
+    from predzoo.leaderboard.view import LeaderboardView
+
+    if args.merge:
+        plan, records, shards = merge(args.merge)
+        written = write_report(plan, records, args.out, shards)
+        return _summary(args.out, records, written)
+
+    shard = parse_shard(args.shard)
+    source, preset = _source(args)
+    overrides = {k: getattr(args, k) for k in OVERRIDES if getattr(args, k) is not None}
+    plan = build_plan(
+        DataSpec.of(source, preset),
+        tables=[t.strip() for t in args.tables.split(",") if t.strip()],
+        budget=args.budget,
+        seeds=args.seeds,
+        first_seed=args.seed,
+        overrides=overrides,
+        registry=args.registry,
+        device=args.device,
+    )
+    if args.dry_run:
+        mine = {r.key for r in plan.shard(*shard)}
+        for run in plan.runs:
+            state = (
+                "cannot be built: " + run.error
+                if run.error
+                else "other shard"
+                if run.key not in mine
+                else "finished"
+                if finished(run, args.out / "runs" / run.folder)
+                else "to train"
+            )
+            console.print(f"{run.name:40s} {run.key}  {state}", highlight=False, soft_wrap=True)
+        return 0
+
+    with progress_bar() as bar:
+        tasks: dict[str, Any] = {}
+
+        def progress(split: str, done: int, total: int) -> None:
+            if split not in tasks:
+                tasks[split] = bar.add_task(f"cache {split}", total=None)
+            bar.update(tasks[split], completed=done, total=total)
+
+        caches = prepare_caches(plan.data, workers=args.workers, progress=progress)
+    runner = Runner(plan, args.out, caches, jobs=args.jobs, shard=shard)
+    view = LeaderboardView(runner.records, console=console)
+    runner.on_change = view.changed
+    try:
+        with view:
+            runner.run()
+    finally:
+        written = write_report(plan, runner.records, args.out, [args.shard])
+    return _summary(args.out, runner.records, written)

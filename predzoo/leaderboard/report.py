@@ -1,0 +1,367 @@
+"""The leaderboard's report: tables as Markdown and CSV, bar charts, the findings, and ``--merge``.
+
+Written into ``--out``::
+
+    leaderboard.md            every table, the paper's findings checked, failed runs, every run
+    tables/<table>.md|.csv    one file each per table (no paths or timings, so shards merge to the same bytes)
+    plots/<table>.png         bar charts of each table's columns (std over seeds as error bars)
+    findings.json             the findings, machine-readable
+    runs.json                 the plan and every run's record (written by the runner, rewritten here)
+
+A Markdown cell is ``mean ± std`` over the finished seeds (just the mean for one seed), then the
+paper's value in brackets where the row has one; the best value of each column is **bold** (lowest,
+except the diversity columns, where the highest is). CSV carries full precision: ``<metric>`` (mean),
+``<metric>_std`` (blank for one seed) and ``<metric>_paper``.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from predzoo import __version__
+from predzoo.errors import PredzooError
+from predzoo.evaluation.metrics import summarize
+from predzoo.leaderboard.findings import Finding, findings
+from predzoo.leaderboard.plan import HIGHER_IS_BETTER, Plan, Row, Table
+from predzoo.leaderboard.runner import (
+    DONE,
+    ELSEWHERE,
+    EVALUATING,
+    FAILED,
+    INTERRUPTED,
+    QUEUED,
+    RUNS_JSON,
+    TRAINING,
+    RunRecord,
+    write_runs_json,
+)
+from predzoo.leaderboard.worker import write_json
+
+DIGITS = 3
+BASELINE_LABEL = "Constant velocity (reference)"
+
+
+@dataclass
+class RowResult:
+    """One table row: the finished seeds' metrics and what became of the others."""
+
+    row: Row
+    metrics: list[dict[str, float]]
+    records: list[RunRecord]
+    baseline: bool = False
+
+    @property
+    def total(self) -> int:
+        return len(self.records)
+
+    @property
+    def failed(self) -> list[RunRecord]:
+        return [r for r in self.records if r.state == FAILED]
+
+    @property
+    def status(self) -> str:
+        if self.baseline:
+            return "reference"
+        done, total = len(self.metrics), self.total
+        if total and done == total:
+            return "done"
+        if self.failed:
+            return "failed" if done == 0 else "partial"
+        if any(r.state == ELSEWHERE for r in self.records) and done == 0:
+            return "other shard"
+        return "not run" if done == 0 else "partial"
+
+    def seeds_cell(self) -> str:
+        if self.baseline:
+            return "–"
+        text = f"{len(self.metrics)}/{self.total}"
+        if self.failed:
+            text += f" · {len(self.failed)} failed"
+        elif self.status in ("not run", "other shard"):
+            text += f" · {self.status}"
+        return text
+
+    def error(self) -> str:
+        return "; ".join(f"seed {r.seed}: {r.error}" for r in self.failed)
+
+
+def by_key(records: Sequence[RunRecord]) -> dict[str, RunRecord]:
+    return {r.key: r for r in records}
+
+
+def combo_results(plan: Plan, records: Sequence[RunRecord]) -> dict[tuple[str, str], list[dict[str, float]]]:
+    """(encoder, decoder) → the metrics of each finished seed, in seed order."""
+    recs = by_key(records)
+    out: dict[tuple[str, str], list[dict[str, float]]] = {}
+    for run in plan.runs:
+        rec = recs.get(run.key)
+        if rec is not None and rec.state == DONE and rec.metrics:
+            out.setdefault(run.combo, []).append(rec.metrics)
+    return out
+
+
+def baseline_metrics(plan: Plan, records: Sequence[RunRecord]) -> dict[str, float] | None:
+    """The constant-velocity baseline on the test split (the same for every run: take the first)."""
+    recs = by_key(records)
+    for run in plan.runs:
+        rec = recs.get(run.key)
+        if rec is not None and rec.state == DONE and rec.constant_velocity:
+            return rec.constant_velocity
+    return None
+
+
+def table_results(plan: Plan, table: Table, records: Sequence[RunRecord]) -> list[RowResult]:
+    recs = by_key(records)
+    rows = []
+    for row in table.rows:
+        mine = [recs[r.key] for r in plan.runs_of(row.combo) if r.key in recs]
+        rows.append(RowResult(row, [r.metrics for r in mine if r.state == DONE and r.metrics], mine))
+    if table.baseline:
+        base = baseline_metrics(plan, records)
+        if base is not None:
+            rows.append(RowResult(Row(BASELINE_LABEL, "–", "–"), [base], [], baseline=True))
+    return rows
+
+
+def _fmt(x: float) -> str:
+    return f"{x:.{DIGITS}f}"
+
+
+def _paper(x: float) -> str:
+    """The paper's value as the paper prints it: two decimals (more only where the value has them)."""
+    return f"{x:.2f}" if abs(x * 100 - round(x * 100)) < 1e-9 else f"{x:g}"
+
+
+def best_values(table: Table, rows: Sequence[RowResult]) -> dict[str, str]:
+    """Per column, the displayed mean of the best row (bold wherever a row shows that value)."""
+    best: dict[str, str] = {}
+    for m in table.metrics:
+        values = [
+            float(_fmt(s[m][0]))
+            for r in rows
+            if not r.baseline and r.metrics and (s := summarize({"x": r.metrics})["x"]) and m in s
+        ]
+        if values:
+            best[m] = _fmt(max(values) if m in HIGHER_IS_BETTER else min(values))
+    return best
+
+
+def markdown_table(table: Table, rows: Sequence[RowResult]) -> str:
+    best = best_values(table, rows)
+    header = ["Model", "Encoder", "Decoder", *table.metrics, "Seeds"]
+    lines = [
+        "| " + " | ".join(header) + " |",
+        "|" + "|".join([":---"] * 3 + ["---:"] * len(table.metrics) + [":---"]) + "|",
+    ]
+    for r in rows:
+        stats = summarize({"x": r.metrics})["x"] if r.metrics else None
+        cells = [r.row.label, r.row.encoder, r.row.decoder]
+        for m in table.metrics:
+            if stats is None or m not in stats:
+                cell = "–"
+            else:
+                mean, std, n = stats[m]
+                shown = _fmt(mean)
+                cell = f"**{shown}**" if best.get(m) == shown and not r.baseline else shown
+                if n > 1:
+                    cell += f" ± {_fmt(std)}"
+            if m in r.row.paper:
+                cell += f" [{_paper(r.row.paper[m])}]"
+            cells.append(cell)
+        cells.append(r.seeds_cell())
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def csv_table(table: Table, rows: Sequence[RowResult]) -> str:
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    head = ["table", "label", "encoder", "decoder", "status", "seeds_done", "seeds_total"]
+    for m in table.metrics:
+        head += [m, f"{m}_std", f"{m}_paper"]
+    writer.writerow([*head, "error"])
+    for r in rows:
+        stats = summarize({"x": r.metrics})["x"] if r.metrics else None
+        line: list[Any] = [
+            table.name,
+            r.row.label,
+            r.row.encoder,
+            r.row.decoder,
+            r.status,
+            len(r.metrics),
+            r.total,
+        ]
+        for m in table.metrics:
+            mean, std, n = stats[m] if stats and m in stats else (None, None, 0)
+            line += [
+                repr(mean) if mean is not None else "",
+                repr(std) if n > 1 else "",
+                repr(r.row.paper[m]) if m in r.row.paper else "",
+            ]
+        writer.writerow([*line, r.error()])
+    return buf.getvalue()
+
+
+def _seconds(s: float | None) -> str:
+    if s is None:
+        return "–"
+    m, sec = divmod(round(s), 60)
+    h, m = divmod(m, 60)
+    return f"{h}:{m:02d}:{sec:02d}" if h else f"{m}:{sec:02d}"
+
+
+def _settings(plan: Plan, shards: Sequence[str]) -> list[str]:
+    d = plan.data
+    data = f"`{d.dataroot}` ({d.version}; train `{d.train}`, model selection `{d.select}`, test `{d.test}`)"
+    if d.preset:
+        data = f"SUMO-town `{d.preset}`: {data}"
+    over = ", ".join(f"{k}={v}" for k, v in sorted(plan.overrides.items()))
+    lines = [
+        f"- data: {data}",
+        f"- budget: `{plan.budget}`" + (f" with {over}" if over else ""),
+        f"- seeds: {', '.join(map(str, plan.seeds))}",
+        f"- device: {plan.device}; predzoo {__version__}",
+    ]
+    if shards != ["1/1"]:
+        lines.append(f"- shards: {', '.join(shards)}")
+    return lines
+
+
+def write_report(
+    plan: Plan, records: Sequence[RunRecord], out: Path, shards: Sequence[str] = ("1/1",), plots: bool = True
+) -> dict[str, Path]:
+    """Write every output file (see the module docstring); returns them by name."""
+    out = Path(out)
+    (out / "tables").mkdir(parents=True, exist_ok=True)
+    written: dict[str, Path] = {}
+    sections = []
+    for table in plan.tables:
+        rows = table_results(plan, table, records)
+        md, text = markdown_table(table, rows), csv_table(table, rows)
+        (out / "tables" / f"{table.name}.md").write_text(f"### {table.title}\n\n{md}\n")
+        (out / "tables" / f"{table.name}.csv").write_text(text)
+        written[f"{table.name}.md"] = out / "tables" / f"{table.name}.md"
+        written[f"{table.name}.csv"] = out / "tables" / f"{table.name}.csv"
+        section = f"## {table.title}\n\n{md}\n"
+        results = {
+            (r.row.label if not r.baseline else "constant velocity"): r.metrics for r in rows if r.metrics
+        }
+        if plots and results:
+            from predzoo.reports.plots import plot_metrics_bars
+
+            png = plot_metrics_bars(
+                results, table.metrics, out / "plots" / f"{table.name}.png", title=table.title
+            )
+            written[f"{table.name}.png"] = png
+            section += f"\n![{table.caption}](plots/{table.name}.png)\n"
+        sections.append(section)
+
+    plugins = {r.decoder: r.provenance.get("decoder", {}).get("name", r.decoder) for r in plan.runs}
+    found = findings(combo_results(plan, records), plugins)
+    write_json(out / "findings.json", {"findings": [dataclasses.asdict(f) for f in found]})
+    written["findings.json"] = out / "findings.json"
+
+    counts: dict[str, int] = {}
+    for r in records:
+        counts[r.state] = counts.get(r.state, 0) + 1
+    order = (DONE, FAILED, INTERRUPTED, TRAINING, EVALUATING, QUEUED, ELSEWHERE)
+    reused = sum(1 for r in records if r.state == DONE and r.reused)
+    total = sum(r.wall_s or 0.0 for r in records)
+    parts = [
+        "# predzoo leaderboard",
+        "",
+        *_settings(plan, list(shards)),
+        f"- runs: {', '.join(f'{counts[s]} {s}' for s in order if counts.get(s))}"
+        + (f" ({reused} finished earlier, reused)" if reused else "")
+        + f"; worker time {_seconds(total)}",
+        "",
+        f"Cells: mean ± std over the finished seeds, [the paper's value]; **bold**: the best of the column "
+        f"(lowest; highest for {', '.join(sorted(HIGHER_IS_BETTER))}). The paper's values are on nuScenes "
+        "with its full schedule: on other data or budgets compare orderings, not values.",
+        "",
+        *sections,
+        "## The paper's findings on this data",
+        "",
+        *(_finding_line(f) for f in found),
+        "",
+    ]
+    failed = [r for r in records if r.state == FAILED]
+    if failed:
+        parts += ["## Failed runs", ""]
+        parts += [f"- `{r.name}`: {r.error}" for r in failed]
+        parts.append("")
+    parts += [
+        "## Runs",
+        "",
+        "| run | state | worker time | attempts | config digest | folder |",
+        "|:---|:---|---:|---:|:---|:---|",
+    ]
+    for r in records:
+        folder = f"`{r.run_dir}`" if r.run_dir else "–"
+        parts.append(
+            f"| {r.name} | {r.state}{' (earlier)' if r.reused else ''} | {_seconds(r.wall_s)} | {r.attempts} "
+            f"| {r.digest or '–'} | {folder} |"
+        )
+    (out / "leaderboard.md").write_text("\n".join(parts) + "\n")
+    written["leaderboard.md"] = out / "leaderboard.md"
+    write_runs_json(out / RUNS_JSON, plan, list(records), list(shards))
+    written[RUNS_JSON] = out / RUNS_JSON
+    return written
+
+
+def _finding_line(f: Finding) -> str:
+    return f"- **{f.status}** — {f.claim}: {f.detail}"
+
+
+# ------------------------------------------------------------------------------------------ merge
+
+#: when shards disagree about a run, the most advanced state wins
+_RANK = {DONE: 0, FAILED: 1, INTERRUPTED: 2, EVALUATING: 3, TRAINING: 4, QUEUED: 5, ELSEWHERE: 6}
+
+
+def load_output(path: Path) -> tuple[Plan, list[RunRecord], list[str]]:
+    """The plan, records and shard labels of one leaderboard output folder."""
+    path = Path(path)
+    try:
+        data = json.loads((path / RUNS_JSON).read_text())
+    except FileNotFoundError:
+        raise PredzooError(f"{path} has no {RUNS_JSON}: not a predzoo leaderboard output") from None
+    except ValueError as exc:
+        raise PredzooError(f"{path / RUNS_JSON} cannot be read: {exc}") from None
+    return (
+        Plan.from_json(data["plan"]),
+        [RunRecord.from_json(r) for r in data["runs"]],
+        list(data.get("shards", [])),
+    )
+
+
+def merge(dirs: Sequence[Path]) -> tuple[Plan, list[RunRecord], list[str]]:
+    """Join shard outputs of one leaderboard: the same plan, each run taken from the shard that ran it."""
+    if not dirs:
+        raise PredzooError("--merge needs at least one leaderboard output folder")
+    plan, records, shards = load_output(dirs[0])
+    ident = plan.identity()
+    merged = {r.key: r for r in records}
+    for d in dirs[1:]:
+        other, recs, more = load_output(d)
+        theirs = other.identity()
+        if theirs != ident:
+            differ = ", ".join(k for k in ident if ident[k] != theirs[k])
+            raise PredzooError(
+                f"{d} comes from another leaderboard than {dirs[0]} (differing: {differ}); "
+                "merge only shards of one command line"
+            )
+        for r in recs:
+            mine = merged.get(r.key)
+            if mine is None or _RANK.get(r.state, 9) < _RANK.get(mine.state, 9):
+                merged[r.key] = r
+        shards += [s for s in more if s not in shards]
+    ordered = [merged[r.key] for r in plan.runs if r.key in merged]
+    return plan, ordered, shards

@@ -1,0 +1,239 @@
+"""One leaderboard run in its own process.
+
+A separate process per run means a crash, an out-of-memory kill or a stuck CUDA context takes down one
+run, not the leaderboard. The worker trains (continuing from ``last.pt`` when an earlier attempt was
+killed), evaluates the best checkpoint on the test split (``metrics.json``), and keeps ``status.json``
+up to date. It sends one event (a dict) per trainer event to the parent's live view; everything else
+(warnings, tracebacks) goes to ``worker.log`` in the run folder.
+
+Two ways in, the same work:
+
+- :func:`child`, the target of a ``multiprocessing`` *forkserver* process: the forkserver imports torch,
+  torch-geometric and the devkit once (:data:`PRELOAD`) and forks a fresh process per run, so a run
+  starts in milliseconds instead of the seconds those imports take. Events go through a pipe.
+- ``python -m predzoo.leaderboard.worker RUN_DIR/spec.json``: a plain subprocess (where there is no
+  forkserver, or to rerun one run by hand). Events are JSON lines on stdout.
+
+Exit status: 0 done, 1 failed (the error is in ``status.json``), 3 the run folder is locked by another
+worker, 130 interrupted (resume later).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+import time
+import traceback
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager, suppress
+from pathlib import Path
+from typing import Any
+
+SPEC, STATUS, METRICS, LOCK, LOG = "spec.json", "status.json", "metrics.json", ".lock", "worker.log"
+#: what the forkserver imports once for every run it forks (the slow imports of a run).
+PRELOAD = (
+    "torch",
+    "torch_geometric",
+    "predzoo.training.trainer",
+    "predzoo.evaluation.report",
+    "predzoo.registry",
+    "predzoo_plugins.graph_layers",
+    "predzoo_plugins.decoders.pgp",
+)
+#: at most one ``step`` event per this many seconds reaches the parent.
+STEP_EVERY_S = 0.5
+
+
+def read_json(path: Path) -> dict[str, Any] | None:
+    """The JSON object at ``path``, or ``None`` when it is missing or half written."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def write_json(path: Path, data: dict[str, Any]) -> None:
+    """Write through a temporary name, so a reader never sees half a file."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(data, indent=1, default=str))
+    os.replace(tmp, path)
+
+
+def update_status(run_dir: Path, **fields: Any) -> dict[str, Any]:
+    status = read_json(run_dir / STATUS) or {}
+    status.update(fields)
+    write_json(run_dir / STATUS, status)
+    return status
+
+
+def _print_json(event: dict[str, Any]) -> None:
+    print(json.dumps(event, default=str), flush=True)
+
+
+#: where :func:`emit` sends events: stdout lines, or the pipe to the parent in a forkserver child.
+_sink: Callable[[dict[str, Any]], None] = _print_json
+
+
+def emit(event: dict[str, Any]) -> None:
+    """Tell the parent; a parent that has gone away is no reason to stop training."""
+    with suppress(OSError, ValueError):
+        _sink(event)
+
+
+class _Events:
+    """Trainer events → stdout lines, steps throttled."""
+
+    def __init__(self) -> None:
+        self.last_step = 0.0
+
+    def __call__(self, event: dict[str, Any]) -> None:
+        if event["event"] == "step":
+            now = time.monotonic()
+            if now - self.last_step < STEP_EVERY_S:
+                return
+            self.last_step = now
+        emit(event)
+
+
+@contextmanager
+def _locked(run_dir: Path) -> Iterator[bool]:
+    """An exclusive lock on the run folder (released by the OS however the process ends)."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: no lock
+        yield True
+        return
+    with open(run_dir / LOCK, "w") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            yield False
+            return
+        yield True
+
+
+def _die_with_parent() -> None:
+    """On Linux, get SIGTERM when the leaderboard dies, rather than train on as an orphan."""
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+
+
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
+def work(spec: dict[str, Any], run_dir: Path) -> dict[str, Any]:
+    """Train (or continue) and evaluate one run; returns its metrics."""
+    import torch
+
+    from predzoo.evaluation.report import evaluate_run
+    from predzoo.leaderboard.plan import DataSpec
+    from predzoo.training.config import RunConfig
+    from predzoo.training.trainer import LAST, train
+
+    if spec.get("threads"):
+        torch.set_num_threads(int(spec["threads"]))
+    run = RunConfig.from_dict(spec["run"])
+    caches = {k: Path(v) for k, v in spec["caches"].items()}
+    source = DataSpec(**spec["data"]).source()
+    train(
+        run,
+        caches["train"],
+        caches["select"],
+        run_dir,
+        resume=(run_dir / LAST).exists(),
+        device=spec.get("device", "cpu"),
+        on_event=_Events(),
+    )
+    emit({"event": "evaluate"})
+    metrics, _ = evaluate_run(run_dir, caches["test"], source, device=spec.get("device", "cpu"))
+    return metrics
+
+
+def run_spec(spec_path: Path) -> int:
+    """Do the run described by ``spec_path`` (in the run folder); returns the exit status."""
+    run_dir = spec_path.parent
+    spec = json.loads(spec_path.read_text())
+    _die_with_parent()
+    signal.signal(signal.SIGTERM, _interrupt)
+    signal.signal(signal.SIGINT, _interrupt)
+    with _locked(run_dir) as ok:
+        if not ok:
+            emit({"event": "failed", "error": f"another process is already running {run_dir.name}"})
+            return 3
+        before = read_json(run_dir / STATUS) or {}
+        attempts, wall = int(before.get("attempts", 0)) + 1, float(before.get("wall_s") or 0.0)
+        update_status(
+            run_dir,
+            key=spec["key"],
+            state="running",
+            attempts=attempts,
+            error=None,
+            pid=os.getpid(),
+            started=time.time(),
+        )
+        t0 = time.perf_counter()
+        try:
+            metrics = work(spec, run_dir)
+        except KeyboardInterrupt:
+            update_status(run_dir, state="interrupted", wall_s=wall + time.perf_counter() - t0)
+            emit({"event": "interrupted"})
+            return 130
+        except Exception as exc:
+            error = f"{type(exc).__name__}: {exc}"
+            traceback.print_exc()
+            update_status(
+                run_dir,
+                state="failed",
+                error=error,
+                wall_s=wall + time.perf_counter() - t0,
+                finished=time.time(),
+            )
+            emit({"event": "failed", "error": error})
+            return 1
+        seconds = wall + time.perf_counter() - t0
+        update_status(run_dir, state="done", wall_s=seconds, finished=time.time())
+        emit({"event": "done", "wall_s": seconds, "minADE_10": metrics.get("minADE_10")})
+    return 0
+
+
+def child(spec_path: str, env: dict[str, str], cwd: str, conn: Any) -> None:
+    """Forkserver entry point: take the parent's environment, log to ``worker.log``, send events to ``conn``."""
+    global _sink
+    os.environ.clear()
+    os.environ.update(env)
+    os.chdir(cwd)
+    fd = os.open(Path(spec_path).parent / LOG, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    os.close(fd)
+    _sink = conn.send
+    try:
+        code = run_spec(Path(spec_path))
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        conn.close()
+    sys.exit(code)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    if len(args) != 1:
+        print(__doc__, file=sys.stderr)
+        return 2
+    return run_spec(Path(args[0]))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

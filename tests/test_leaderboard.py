@@ -1,0 +1,480 @@
+"""``predzoo leaderboard``: a tiny leaderboard on the fixture, failures, a kill and resume, shards, findings.
+
+Every run here is tiny (48 training samples, one epoch, 40 traversal samples); the end-to-end leaderboard
+runs once per module and the tests read its output.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from rich.console import Console
+
+from predzoo.cli import main
+from predzoo.data.fixture import VERSION
+from predzoo.errors import PredzooError
+from predzoo.evaluation.metrics import METRIC_ORDER
+from predzoo.leaderboard import (
+    DataSpec,
+    RunRecord,
+    build_plan,
+    findings,
+    merge,
+    prepare_caches,
+    run_leaderboard,
+    write_report,
+)
+from predzoo.leaderboard.findings import DOES_NOT_HOLD, HOLDS, NOT_MEASURED
+from predzoo.leaderboard.plan import (
+    COMPARISON_TABLE,
+    DIVERSITY_METRICS,
+    MAIN_METRICS,
+    with_plugin_decoders,
+)
+from predzoo.leaderboard.view import LeaderboardView
+from predzoo.presets import LeaderboardRow, load_presets
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = {
+    "pretrain_epochs": 1,
+    "finetune_epochs": 0,
+    "num_samples": 40,
+    "train_limit": 48,
+    "val_limit": 32,
+    "batch_size": 16,
+}
+SPLITS = ("mini_train", "mini_val", "mini_val")
+REGISTRY = """
+[encoder.suc]
+proximal_edges = false
+agent_attention = false
+graph_layer = "none"
+num_layers = 1
+
+[encoder.gat2]
+graph_layer = "gat"
+num_layers = 2
+
+[decoder.pgp]
+num_samples = 40
+
+[decoder.lv_only]
+num_samples = 40
+
+[decoder.broken]
+description = "MTP predicting 6 points of a 12-point future: fails in its first training step"
+plugin = "mtp"
+future_steps = 6
+
+[leaderboard.encoder_ablation]
+caption = "Encoder ablations"
+source = "Table 2"
+metrics = ["minADE_5", "minADE_10", "MissRate_2_5", "MissRate_2_10", "OffRoadRate"]
+rows = [
+    { encoder = "suc", decoder = "pgp", label = "E_suc", paper = { minADE_5 = 1.35, minADE_10 = 1.03 } },
+    { encoder = "gat2", decoder = "pgp", label = "+ GAT x 2", paper = { minADE_5 = 1.31 } },
+]
+
+[leaderboard.decoder_ablation]
+caption = "Decoder ablations"
+source = "Table 3"
+metrics = ["minADE_5", "minADE_10", "MissRate_2_5", "MissRate_2_10", "OffRoadRate", "lanes_10", "var_speed_10"]
+rows = [
+    { encoder = "gat2", decoder = "lv_only", label = "LV only" },
+    { encoder = "gat2", decoder = "pgp", label = "Traversals + LV", paper = { OffRoadRate = 0.03 } },
+    { encoder = "gat2", decoder = "broken", label = "Broken MTP" },
+]
+"""
+#: a plugin row naming a decoder nobody registered: fails when the plan is built, never reaches a worker.
+UNKNOWN = LeaderboardRow(table="decoder_ablation", encoder="gat2", decoder="nosuch", label="Unknown decoder")
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    """Caches under a private PREDZOO_HOME, one thread per worker (reproducible), built-in plugins only."""
+    home = tmp_path_factory.mktemp("home")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("PREDZOO_HOME", str(home))
+        mp.setenv("OMP_NUM_THREADS", "1")
+        mp.setenv("PREDZOO_DISABLE_PLUGIN_AUTOLOAD", "1")
+        yield home
+
+
+@pytest.fixture(scope="module")
+def registry(tmp_path_factory):
+    path = tmp_path_factory.mktemp("registry") / "registry.toml"
+    path.write_text(REGISTRY)
+    return path
+
+
+@pytest.fixture(scope="module")
+def data(fixture_root):
+    return DataSpec(str(fixture_root.resolve()), VERSION, *SPLITS)
+
+
+@pytest.fixture(scope="module")
+def caches(env, data):
+    return prepare_caches(data)
+
+
+def tiny_plan(data, registry, **kw):
+    return build_plan(
+        data,
+        tables=["encoder", "decoder"],
+        budget="tiny",
+        overrides=TINY,
+        registry=registry,
+        extra_rows=[UNKNOWN],
+        **kw,
+    )
+
+
+def quiet() -> Console:
+    return Console(file=io.StringIO(), width=120)
+
+
+@pytest.fixture(scope="module")
+def full(tmp_path_factory, data, registry, caches):
+    """The whole tiny leaderboard, unsharded, two runs at a time."""
+    out = tmp_path_factory.mktemp("lb") / "full"
+    plan = tiny_plan(data, registry)
+    t0 = time.perf_counter()
+    records = run_leaderboard(plan, out, jobs=2, caches=caches, console=quiet(), live=False)
+    write_report(plan, records, out)
+    return plan, records, out, time.perf_counter() - t0
+
+
+def run_metrics(out: Path, name: str) -> dict[str, float]:
+    (run_dir,) = (out / "runs").glob(f"{name}-*")
+    return json.loads((run_dir / "metrics.json").read_text())["metrics"]
+
+
+def md_rows(path: Path) -> list[dict[str, str]]:
+    lines = [ln for ln in path.read_text().splitlines() if ln.startswith("|")]
+    cells = [[c.strip() for c in ln.strip("|").split("|")] for ln in lines]
+    return [dict(zip(cells[0], row, strict=True)) for row in cells[2:]]
+
+
+CELL = re.compile(r"^(?:(\*\*)?(-?\d+\.\d+)\**|–)(?: ± (\d+\.\d+))?(?: \[([-\d.e]+)\])?$")
+
+
+def parse_cell(cell: str) -> tuple[float | None, bool, float | None]:
+    """(value, bold, paper) of a Markdown cell."""
+    m = CELL.match(cell)
+    assert m, f"unparsable cell {cell!r}"
+    return (float(m[2]) if m[2] else None), bool(m[1]), (float(m[4]) if m[4] else None)
+
+
+# ------------------------------------------------------------------------------------------ end to end
+
+
+def test_tiny_leaderboard_writes_tables_equal_to_each_runs_metrics(full):
+    plan, records, out, seconds = full
+    for name in ("leaderboard.md", "runs.json", "findings.json", "registry.toml"):
+        assert (out / name).is_file(), name
+    assert (out / "plots" / "encoder_ablation.png").stat().st_size > 1000
+    assert [r.name for r in records] == [
+        "suc-pgp-seed0",
+        "gat2-pgp-seed0",
+        "gat2-lv_only-seed0",
+        "gat2-broken-seed0",
+        "gat2-nosuch-seed0",
+    ], "each distinct combination once: gat2+pgp is in both tables"
+    expected = {
+        "encoder_ablation": [("E_suc", "suc-pgp"), ("+ GAT x 2", "gat2-pgp")],
+        "decoder_ablation": [
+            ("LV only", "gat2-lv_only"),
+            ("Traversals + LV", "gat2-pgp"),
+            ("Broken MTP", None),
+            ("Unknown decoder", None),
+        ],
+    }
+    paper = {t.name: {r.label: r.paper for r in t.rows} for t in plan.tables}
+    for table in plan.tables:
+        rows = list(csv.DictReader((out / "tables" / f"{table.name}.csv").open()))
+        md = md_rows(out / "tables" / f"{table.name}.md")
+        assert [r["label"] for r in rows] == [label for label, _ in expected[table.name]]
+        assert list(md[0]) == ["Model", "Encoder", "Decoder", *table.metrics, "Seeds"]
+        assert [r["Model"] for r in md] == [label for label, _ in expected[table.name]]
+        for (label, name), row, mrow in zip(expected[table.name], rows, md, strict=True):
+            if name is None:
+                assert row["status"] == "failed" and row["error"]
+                assert all(parse_cell(mrow[m])[0] is None for m in table.metrics)
+                continue
+            metrics = run_metrics(out, name)
+            assert row["status"] == "done" and row["seeds_done"] == "1"
+            for m in table.metrics:
+                assert float(row[m]) == metrics[m], (table.name, label, m)
+                value, _, paper_value = parse_cell(mrow[m])
+                assert value == pytest.approx(metrics[m], abs=5e-4), (table.name, label, m)
+                assert paper_value == paper[table.name][label].get(m)
+                assert (row[f"{m}_paper"] != "") == (m in paper[table.name][label])
+    # bold marks the best of each column (lowest; highest for the diversity columns)
+    md = md_rows(out / "tables" / "decoder_ablation.md")
+    for m in ("minADE_10", "lanes_10"):
+        values = {r["Model"]: parse_cell(r[m]) for r in md if parse_cell(r[m])[0] is not None}
+        best = (max if m in DIVERSITY_METRICS else min)(v for v, _, _ in values.values())
+        assert all(bold == (v == best) for v, bold, _ in values.values()), m
+    print(f"tiny leaderboard: {seconds:.1f} s")
+
+
+def test_a_failing_combination_is_reported_with_its_error_and_the_others_finish(full):
+    _, records, out, _ = full
+    by_name = {r.name: r for r in records}
+    assert {n for n, r in by_name.items() if r.state == "done"} == {
+        "suc-pgp-seed0",
+        "gat2-pgp-seed0",
+        "gat2-lv_only-seed0",
+    }
+    broken, unknown = by_name["gat2-broken-seed0"], by_name["gat2-nosuch-seed0"]
+    assert broken.state == "failed" and "must match the size" in broken.error  # crashed inside its worker
+    assert unknown.state == "failed" and "unknown decoder 'nosuch'" in unknown.error  # never started
+    stored = {r["folder"]: r for r in json.loads((out / "runs.json").read_text())["runs"]}
+    assert stored[broken.folder]["state"] == "failed" and stored[broken.folder]["error"] == broken.error
+    status = json.loads((out / "runs" / broken.folder / "status.json").read_text())
+    assert status["state"] == "failed" and status["error"] == broken.error
+    assert "Traceback" in (out / "runs" / broken.folder / "worker.log").read_text()
+    report = (out / "leaderboard.md").read_text()
+    failed = report.split("## Failed runs")[1].split("##")[0]
+    assert f"`gat2-broken-seed0`: {broken.error}" in failed and "`gat2-nosuch-seed0`" in failed
+    for rec in records:
+        if rec.state == "done":
+            assert rec.digest and rec.wall_s and rec.wall_s > 0 and rec.metrics and rec.attempts == 1
+
+
+def expected_findings(out: Path) -> dict[str, str]:
+    """What the findings must say, from the runs' metrics.json alone."""
+    pgp, lv = run_metrics(out, "gat2-pgp"), run_metrics(out, "gat2-lv_only")
+    return {
+        # traversal-conditioned: pgp; others measured: lv_only (the broken MTP failed)
+        "offroad": HOLDS if pgp["OffRoadRate"] < lv["OffRoadRate"] else DOES_NOT_HOLD,
+        "lanes": HOLDS if pgp["lanes_10"] > lv["lanes_10"] else DOES_NOT_HOLD,
+        "speed": NOT_MEASURED,  # no traversal_only row
+        "encoder": NOT_MEASURED,  # no suc_prox, suc_prox_attn rows
+    }
+
+
+def test_findings_say_what_the_numbers_say(full):
+    _, _, out, _ = full
+    found = {f["id"]: f for f in json.loads((out / "findings.json").read_text())["findings"]}
+    assert {k: f["status"] for k, f in found.items()} == expected_findings(out)
+    section = (out / "leaderboard.md").read_text().split("## The paper's findings on this data")[1]
+    for f in found.values():
+        assert f"**{f['status']}** — {f['claim']}" in section
+
+
+def test_findings_holds_does_not_hold_and_not_measured():
+    def res(**values):
+        return [dict(values)]
+
+    good = {
+        ("gat2", "pgp"): res(OffRoadRate=0.03, lanes_10=1.4, var_speed_10=4.0),
+        ("gat2", "traversal_only"): res(OffRoadRate=0.04, var_speed_10=2.3),
+        ("gat2", "lv_only"): res(OffRoadRate=0.05, lanes_10=1.2),
+        ("gat2", "mtp"): res(OffRoadRate=0.08),
+        ("suc", "pgp"): res(minADE_10=1.03),
+        ("suc_prox", "pgp"): res(minADE_10=1.01),
+        ("suc_prox_attn", "pgp"): res(minADE_10=1.00),
+    }
+    assert {f.id: f.status for f in findings(good)} == dict.fromkeys(
+        ("offroad", "lanes", "speed", "encoder"), HOLDS
+    )
+    bad = {
+        **good,
+        ("gat2", "traversal_only"): res(OffRoadRate=0.06, var_speed_10=5.0),  # above lv_only's 0.05
+        ("gat2", "lv_only"): res(OffRoadRate=0.05, lanes_10=1.4),  # a tie does not hold
+        ("suc_prox_attn", "pgp"): res(minADE_10=1.02),  # attention makes it worse
+    }
+    assert {f.id: f.status for f in findings(bad)} == dict.fromkeys(
+        ("offroad", "lanes", "speed", "encoder"), DOES_NOT_HOLD
+    )
+    assert all(f.status == NOT_MEASURED for f in findings({}))
+    # decoders are recognised by plugin: a preset "trav" of traversal_only counts as traversal-conditioned
+    renamed = {("gat2", "trav"): res(OffRoadRate=0.01), ("gat2", "mtp"): res(OffRoadRate=0.02)}
+    (offroad,) = [f for f in findings(renamed, {"trav": "traversal_only"}) if f.id == "offroad"]
+    assert offroad.status == HOLDS and "gat2+trav" in offroad.detail
+
+
+def test_shards_merge_to_the_unsharded_tables(full, tmp_path, data, registry, caches):
+    plan, _, out, _ = full
+    parts = [tmp_path / "shard-1", tmp_path / "shard-2"]
+    seen = []
+    for i, part in enumerate(parts, start=1):
+        shard_plan = tiny_plan(data, registry)
+        assert shard_plan.identity() == plan.identity()
+        # the second shard starts each worker as `python -m predzoo.leaderboard.worker`: same numbers
+        launcher = "forkserver" if i == 1 else "subprocess"
+        records = run_leaderboard(
+            shard_plan, part, shard=(i, 2), caches=caches, console=quiet(), live=False, launcher=launcher
+        )
+        write_report(shard_plan, records, part, [f"{i}/2"])
+        seen.append({r.key for r in records if r.state != "other shard"})
+    assert not seen[0] & seen[1] and seen[0] | seen[1] == {r.key for r in plan.runs}
+    assert (
+        main(["leaderboard", "--merge", *map(str, parts), "--out", str(tmp_path / "merged")]) == 1
+    )  # 2 failed
+    for name in sorted(p.name for p in (out / "tables").iterdir()):
+        assert (tmp_path / "merged" / "tables" / name).read_text() == (out / "tables" / name).read_text(), (
+            name
+        )
+    merged = json.loads((tmp_path / "merged" / "runs.json").read_text())
+    assert merged["shards"] == ["1/2", "2/2"]
+    other = tiny_plan(data, registry, seeds=2)
+    write_report(other, [RunRecord.of(r, None) for r in other.runs], tmp_path / "other")
+    with pytest.raises(PredzooError, match="another leaderboard"):
+        merge([parts[0], tmp_path / "other"])
+
+
+def test_a_killed_leaderboard_resumes_and_trains_only_what_had_not_finished(
+    env, caches, fixture_root, registry, tmp_path
+):
+    out = tmp_path / "killed"
+    args = ["leaderboard", "--registry", str(registry), "--tables", "encoder", "--budget", "tiny"]
+    args += [
+        "--dataroot",
+        str(fixture_root),
+        "--version",
+        VERSION,
+        "--splits",
+        ",".join(SPLITS),
+        "--out",
+        str(out),
+    ]
+    args += ["--pretrain-epochs", "1", "--finetune-epochs", "1", "--num-samples", "40"]
+    args += ["--train-limit", "48", "--val-limit", "32", "--batch-size", "16", "--jobs", "1"]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "predzoo", *args],
+        start_new_session=True,  # its own process group: the kill takes the workers too, not pytest
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env={**os.environ},
+    )
+    try:
+        deadline = time.monotonic() + 150
+        while time.monotonic() < deadline and proc.poll() is None:
+            first = list(out.glob("runs/suc-pgp-seed0-*/metrics.json"))
+            second = list(out.glob("runs/gat2-pgp-seed0-*/last.pt"))
+            if first and second:
+                break
+            time.sleep(0.02)
+        os.killpg(proc.pid, signal.SIGKILL)  # the leaderboard and its workers, mid-run, no cleanup
+    finally:
+        proc.wait(timeout=30)
+    (first_dir,) = out.glob("runs/suc-pgp-seed0-*")
+    (second_dir,) = out.glob("runs/gat2-pgp-seed0-*")
+    assert (first_dir / "metrics.json").is_file() and not (second_dir / "metrics.json").exists()
+    first_metrics = (first_dir / "metrics.json").stat().st_mtime_ns
+    second_log = (second_dir / "log.jsonl").read_text()
+    assert second_log, "the second run had finished an epoch when it was killed"
+
+    assert main(args) == 0
+    assert (first_dir / "metrics.json").stat().st_mtime_ns == first_metrics, (
+        "a finished run is never retrained"
+    )
+    assert json.loads((first_dir / "status.json").read_text())["attempts"] == 1
+    status = json.loads((second_dir / "status.json").read_text())
+    assert status["state"] == "done" and status["attempts"] == 2
+    log = (second_dir / "log.jsonl").read_text()
+    assert log.startswith(second_log), "the killed run continued from its last.pt, not from scratch"
+    assert [json.loads(line)["epoch"] for line in log.splitlines()] == [0, 1]
+    stored = {r["folder"]: r for r in json.loads((out / "runs.json").read_text())["runs"]}
+    assert stored[first_dir.name]["reused"] and not stored[second_dir.name]["reused"]
+
+
+# ------------------------------------------------------------------------------------------ plan, CLI, view
+
+
+def test_the_real_registry_plans_every_table_with_accumulator_metric_keys(env, data):
+    plan = build_plan(data, budget="tiny", registry=ROOT / "registry.toml", extra_rows=[])
+    names = [t.name for t in plan.tables]
+    assert names[:4] == [
+        "encoder_ablation",
+        "decoder_ablation",
+        "lateral_diversity",
+        "longitudinal_diversity",
+    ]
+    for table in plan.tables:
+        assert set(table.metrics) <= set(METRIC_ORDER), (table.name, table.metrics)
+        for row in table.rows:
+            assert set(row.paper) <= set(table.metrics) | set(DIVERSITY_METRICS), (table.name, row.label)
+    by_name = {t.name: t for t in plan.tables}
+    assert by_name["decoder_ablation"].metrics == MAIN_METRICS
+    assert by_name["lateral_diversity"].metrics == ("lanes_10", "var_yaw_10")
+    comparison = by_name[COMPARISON_TABLE]
+    assert {r.decoder for r in comparison.rows} == set(load_presets(ROOT / "registry.toml").decoders)
+    assert {r.encoder for r in comparison.rows} == {"gat2"}
+    assert next(r for r in comparison.rows if r.decoder == "pgp").label == "Traversals + LV"
+    combos = [r.combo for r in plan.runs]
+    assert len(combos) == len(set(combos)) == 11  # 7 encoders × pgp + 4 other decoders with gat2
+    assert all(r.error is None for r in plan.runs)
+    shards = [plan.shard(i, 3) for i in (1, 2, 3)]
+    assert sorted(r.key for s in shards for r in s) == sorted(r.key for r in plan.runs)
+    assert [
+        t.name
+        for t in build_plan(data, tables=["diversity"], registry=ROOT / "registry.toml", extra_rows=[]).tables
+    ] == [
+        "lateral_diversity",
+        "longitudinal_diversity",
+    ]
+    assert (
+        build_plan(data, budget="paper", registry=ROOT / "registry.toml", extra_rows=[])
+        .runs[0]
+        .config["pretrain_epochs"]
+        == 100
+    )
+
+
+def test_a_plugin_decoder_without_a_preset_gets_one_with_its_defaults(tmp_path):
+    text = with_plugin_decoders(REGISTRY, ["constvel"])
+    (tmp_path / "registry.toml").write_text(text)
+    presets = load_presets(tmp_path / "registry.toml", check_plugins=False)
+    assert presets.decoders["constvel"].plugin == "constvel" and presets.decoders["constvel"].options == {}
+    assert with_plugin_decoders(REGISTRY, []) == REGISTRY
+
+
+def test_cli_errors_and_dry_run(env, fixture_root, registry, tmp_path, capsys):
+    base = ["leaderboard", "--registry", str(registry), "--dataroot", str(fixture_root), "--version", VERSION]
+    base += ["--splits", ",".join(SPLITS), "--out", str(tmp_path / "lb")]
+    assert main([*base, "--tables", "encodr"]) == 1
+    assert "unknown table 'encodr'" in capsys.readouterr().err
+    assert main([*base, "--shard", "3/2"]) == 1
+    assert "--shard 3/2" in capsys.readouterr().err
+    assert main([*base, "--tables", "decoder", "--dry-run", "--shard", "1/2"]) == 0
+    lines = capsys.readouterr().out.split("\n")
+    listed = [ln.split()[0] for ln in lines if "seed0" in ln]
+    assert listed == ["gat2-lv_only-seed0", "gat2-pgp-seed0", "gat2-broken-seed0"]
+    assert sum("other shard" in ln for ln in lines) == 1
+    assert main(["leaderboard", "--merge", str(tmp_path / "nowhere")]) == 1
+    assert "not a predzoo leaderboard output" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["leaderboard", "--help"])
+    assert "--budget paper" in capsys.readouterr().out
+
+
+def test_live_view_shows_each_state(data, registry, env):
+    plan = tiny_plan(data, registry)
+    records = [RunRecord.of(r, None) for r in plan.runs]
+    records[0].state, records[0].progress = (
+        "training",
+        {"epoch": 1, "epochs": 3, "step": 4, "steps": 9, "loss": 2.5},
+    )
+    records[1].state, records[1].metrics, records[1].wall_s = "done", {"minADE_10": 1.234}, 61.0
+    records[2].state = "evaluating"
+    console = Console(file=io.StringIO(), record=True, width=200, force_terminal=True)
+    view = LeaderboardView(records, console=console, live=True)
+    console.print(view.render())
+    text = console.export_text()
+    assert "epoch 2/3 · step 4/9" in text and "loss 2.500" in text
+    assert "minADE_10 1.234" in text and "1:01" in text and "evaluating" in text and "queued" in text
+    assert "unknown decoder 'nosuch'" in text
+    assert "1 done · 1 failed · 1 training · 1 evaluating · 1 queued" in text
