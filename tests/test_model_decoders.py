@@ -70,7 +70,7 @@ def test_each_decoder_overfits_a_small_batch(decoder):
     for step in range(120):
         pred = model(batch, generator=torch.Generator().manual_seed(step))
         loss = model.loss(batch, pred)["total"]
-        first = float(loss) if first is None else first
+        first = float(loss.detach()) if first is None else first
         opt.zero_grad()
         loss.backward()
         opt.step()
