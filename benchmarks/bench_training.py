@@ -23,7 +23,7 @@ from predzoo.evaluation.metrics import MetricAccumulator
 from predzoo.training.config import RunConfig
 from predzoo.training.trainer import build_model, train
 
-RUN = RunConfig(pretrain_epochs=1, finetune_epochs=2, batch_size=32, train_limit=2048, val_limit=256)
+RUN = RunConfig(pretrain_epochs=1, finetune_epochs=4, batch_size=32, train_limit=2048, val_limit=256)
 
 
 def rss_mb() -> float:
@@ -64,7 +64,7 @@ def test_training_two_processes(benchmark, caches, tmp_path):
         out = tmp_path / "ddp"
         cmd = [
             sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29531",
-            "-m", "predzoo", "train", "--budget", "quick", "--num-samples", "1000", "--pretrain-epochs", "1", "--finetune-epochs", "2",
+            "-m", "predzoo", "train", "--budget", "quick", "--num-samples", "1000", "--pretrain-epochs", "1", "--finetune-epochs", "4",
             "--train-cache", str(caches[0]), "--val-cache", str(caches[1]), "--out", str(out),
         ]  # fmt: skip
         env = {**os.environ, "OMP_NUM_THREADS": "1"}

@@ -19,7 +19,7 @@ BUDGETS: dict[str, dict[str, Any]] = {
         "val_limit": 64,
         "num_samples": 100,
     },
-    "quick": {"pretrain_epochs": 3, "finetune_epochs": 4, "num_samples": 200},
+    "quick": {"pretrain_epochs": 4, "finetune_epochs": 8, "num_samples": 200},
     "full": {"pretrain_epochs": 10, "finetune_epochs": 20},
     "paper": {"pretrain_epochs": 100, "finetune_epochs": 100, "optimizer": "adam", "lr": 1e-3},
 }

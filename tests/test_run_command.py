@@ -1,0 +1,50 @@
+"""``predzoo run`` end to end on the fixture: caches, training, evaluation, report, seeds, resume."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from predzoo.cli import main
+
+
+@pytest.fixture(scope="module")
+def finished(fixture_root, tmp_path_factory):
+    home = tmp_path_factory.mktemp("home")
+    out = tmp_path_factory.mktemp("runs")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("PREDZOO_HOME", str(home))
+    argv = [
+        "run", "--dataroot", str(fixture_root), "--version", "v1.0-mini",
+        "--splits", "mini_train,mini_val,mini_val", "--budget", "tiny", "--num-samples", "30",
+        "--pretrain-epochs", "1", "--finetune-epochs", "1", "--seeds", "2", "--workers", "1", "--out", str(out),
+    ]  # fmt: skip
+    code = main(argv)
+    yield code, out, argv
+    mp.undo()
+
+
+def test_run_trains_evaluates_and_reports_every_seed(finished):
+    code, out, _ = finished
+    assert code == 0
+    for seed in (0, 1):
+        run = out / f"gat2-pgp-seed{seed}"
+        report = json.loads((run / "metrics.json").read_text())
+        assert report["run"]["seed"] == seed and report["samples"] > 0
+        for key in ("minADE_10", "MissRate_2_10", "OffRoadRate", "lanes_10", "var_speed_10"):
+            assert key in report["metrics"] and key in report["constant_velocity"]
+        assert len(list((run / "plots").glob("sample-*.png"))) >= 1
+    table = (out / "metrics.md").read_text()
+    assert "gat2 + pgp" in table and "constant velocity" in table and "±" in table  # mean ± std over seeds
+    seeds = json.loads((out / "gat2-pgp-seeds.json").read_text())
+    assert len(seeds) == 2 and seeds[0] != seeds[1]
+
+
+def test_a_finished_run_is_not_overwritten_and_resume_reuses_it(finished, capsys):
+    _, out, argv = finished
+    assert main(argv) == 1
+    assert "already holds a finished run" in capsys.readouterr().err
+    before = (out / "gat2-pgp-seed0" / "last.pt").stat().st_mtime_ns
+    assert main([*argv, "--resume"]) == 0
+    assert (out / "gat2-pgp-seed0" / "last.pt").stat().st_mtime_ns == before, "resume must not retrain"
