@@ -63,6 +63,13 @@ def progress_bar() -> Progress:
     )
 
 
+def synth_progress(bar: Progress, task: int):
+    """A SUMO-town ``(stage, fraction)`` callback that moves a 0–100 % bar."""
+    return lambda stage, frac: bar.update(
+        task, completed=round(100 * frac), description=f"SUMO-town: {stage}"
+    )
+
+
 def run_prepare(args: argparse.Namespace) -> int:
     from predzoo.data.cache import prepare
 
@@ -107,12 +114,7 @@ def run_synth(args: argparse.Namespace) -> int:
     from predzoo.data.sumo_town import synthesize
 
     with progress_bar() as bar:
-        task = bar.add_task(f"SUMO-town {args.preset}", total=1.0)
-        root = synthesize(
-            args.out,
-            preset=args.preset,
-            seed=args.seed,
-            progress=lambda stage, frac: bar.update(task, completed=frac, description=f"SUMO-town: {stage}"),
-        )
+        task = bar.add_task(f"SUMO-town {args.preset}", total=100)
+        root = synthesize(args.out, preset=args.preset, seed=args.seed, progress=synth_progress(bar, task))
     console.print(f"SUMO-town dataroot: {root}")
     return 0

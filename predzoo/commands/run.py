@@ -18,7 +18,7 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
-from predzoo.commands.data import progress_bar
+from predzoo.commands.data import progress_bar, synth_progress
 from predzoo.errors import PredzooError
 from predzoo.training.budgets import BUDGETS, budget
 from predzoo.training.config import RunConfig
@@ -161,12 +161,8 @@ def run_command(args: argparse.Namespace) -> int:
 
     with progress_bar() as bar:
         if args.dataroot is None:
-            task = bar.add_task("SUMO-town", total=1.0)
-            source = pipeline.sumo_town(
-                args.preset,
-                0,
-                progress=lambda stage, f: bar.update(task, completed=f, description=f"SUMO-town: {stage}"),
-            )
+            task = bar.add_task("SUMO-town", total=100)
+            source = pipeline.sumo_town(args.preset, 0, progress=synth_progress(bar, task))
         else:
             names = args.splits.split(",")
             if len(names) != 3:
