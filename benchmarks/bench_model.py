@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from predzoo.data.batch import collate
-from predzoo.model import Predictor
+from predzoo.registry import build_predictor
 from predzoo.testing import random_batch_samples
 
 BATCH = 32
@@ -30,7 +30,7 @@ def batch():
 @pytest.fixture(scope="module")
 def model():
     torch.manual_seed(0)
-    return Predictor.from_presets("gat2", "pgp")
+    return build_predictor("gat2", "pgp")
 
 
 def _info(benchmark, model, batch, per_sample: bool) -> None:

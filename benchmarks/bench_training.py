@@ -14,6 +14,7 @@ import time
 
 import pytest
 
+from predzoo.checkpoints import build_model
 from predzoo.data.cache import prepare
 from predzoo.data.dataset import CacheDataset, make_loader
 from predzoo.evaluation.baselines import constant_velocity
@@ -21,7 +22,7 @@ from predzoo.evaluation.evaluate import predictions
 from predzoo.evaluation.maps import EvalMaps
 from predzoo.evaluation.metrics import MetricAccumulator
 from predzoo.training.config import RunConfig
-from predzoo.training.trainer import build_model, train
+from predzoo.training.trainer import train
 
 RUN = RunConfig(pretrain_epochs=1, finetune_epochs=4, batch_size=32, train_limit=2048, val_limit=256)
 

@@ -26,7 +26,7 @@ _EXPORTS = {
     "Prediction": "predzoo.model",
     "Predictor": "predzoo.model",
     "Targets": "predzoo.model",
-    "LeaderboardRow": "predzoo.presets",
+    "LeaderboardRow": "predzoo.leaderboard_rows",
 }
 __all__ = sorted([*_EXPORTS, "__version__"])
 

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import difflib
+from collections.abc import Iterable
+
 
 class PredzooError(Exception):
     """Base class: a problem with the user's input or environment, stated in words."""
@@ -17,3 +20,9 @@ class CacheError(PredzooError):
 
 class PluginError(PredzooError):
     """An unknown plugin name, a plugin that fails to import, or a broken preset."""
+
+
+def did_you_mean(name: str, known: Iterable[str]) -> str:
+    """``"; did you mean 'x'?"`` when a known name is close to ``name``, else ``""``."""
+    close = difflib.get_close_matches(name, list(known), n=1, cutoff=0.6)
+    return f"; did you mean '{close[0]}'?" if close else ""

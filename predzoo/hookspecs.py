@@ -20,8 +20,8 @@ import pluggy
 
 if TYPE_CHECKING:
     from predzoo.data.adapter import DatasetAdapter
+    from predzoo.leaderboard_rows import LeaderboardRow
     from predzoo.model.base import Decoder, GraphLayer
-    from predzoo.presets import LeaderboardRow
 
 #: the project name that ties specs and implementations together.
 PROJECT = "predzoo"

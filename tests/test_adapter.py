@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import itertools
+import json
 import math
 import shutil
+from collections import Counter
 
 import numpy as np
 import pytest
@@ -181,8 +183,32 @@ def test_a_target_with_one_annotation_gets_masked_history(adapter):
     sample, notes = adapter.build(token("straight", 10))  # its first annotation
     assert sample.target_hist_mask.tolist() == [False] * 4 + [True]
     assert not sample.target_hist[:-1].any() and (sample.target_hist[-1, 2:] == 0).all()
-    assert notes["no_history"] == 1 and notes["nan_motion"] == 1
+    assert notes["no_history"] == 1 and notes["target_states"] == 1
+    assert notes["target_motion_filled_track_start"] == 1  # the devkit has no speed for it
     sample.validate()
+
+
+def test_motion_notes_tell_a_broken_dataroot_from_a_clean_one(fixture_root, tmp_path):
+    """Track starts are normal; a NaN pose in the tables shows up as its own count, naming the agents."""
+    tokens = [token("braker", 6), token("braker", 12)]
+    clean = NuScenesAdapter(fixture_root, fx.VERSION)
+    clean_notes = sum((clean.build(t)[1] for t in tokens), Counter())
+    assert clean_notes["target_states"] == 10 and clean_notes["agent_states"] > 0  # full histories
+    assert not any("time_gap" in k or "non_finite" in k for k in clean_notes)
+
+    broken_root = tmp_path / "nuscenes"
+    shutil.copytree(fixture_root, broken_root)
+    table = broken_root / fx.VERSION / "sample_annotation.json"
+    anns = json.loads(table.read_text())
+    instance, sample = tokens[0].split("_")
+    hit = next(a for a in anns if a["instance_token"] == instance and a["sample_token"] == sample)
+    past = next(a for a in anns if a["token"] == hit["prev"])
+    past["translation"][0] = float("nan")  # one bad pose, two steps of the target's history
+    table.write_text(json.dumps(anns))
+    broken = NuScenesAdapter(broken_root, fx.VERSION)
+    notes = sum((broken.build(t)[1] for t in tokens), Counter())
+    assert notes["target_motion_filled_non_finite"] == 2  # its own step and the one after it
+    assert notes["target_states"] == clean_notes["target_states"]
 
 
 def test_skips_name_their_reason(adapter, fixture_root):

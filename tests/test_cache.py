@@ -31,7 +31,8 @@ def test_prepare_writes_every_target_once_with_a_manifest(cache, adapter):
     assert summary.written + sum(summary.skipped.values()) == len(tokens)
     assert summary.written == len(tokens)  # the fixture's targets all have a lane and a full future
     assert len(list(out.glob("shard-*.bin"))) == -(-len(tokens) // 32)
-    assert summary.notes["nan_motion"] > 0  # agents on their first annotation
+    assert summary.notes["agent_motion_filled_track_start"] > 0  # agents on their first annotation
+    assert not any("time_gap" in k or "non_finite" in k for k in summary.notes)  # a clean dataroot
     ds = CacheDataset(out)
     assert len(ds) == summary.written
     assert [ds[i].token for i in range(len(ds))] == tokens

@@ -42,7 +42,7 @@ from predzoo.leaderboard.plan import (
     with_plugin_decoders,
 )
 from predzoo.leaderboard.view import LeaderboardView
-from predzoo.presets import LeaderboardRow, load_presets
+from predzoo.registry import LeaderboardRow, load_presets
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = {

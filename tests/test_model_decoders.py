@@ -9,7 +9,7 @@ from predzoo.data.batch import collate
 from predzoo.errors import PluginError
 from predzoo.model import Predictor
 from predzoo.model.policy import END
-from predzoo.presets import load_presets
+from predzoo.registry import build_predictor, load_presets
 from predzoo.testing import random_batch_samples
 
 PRESETS = load_presets()
@@ -22,7 +22,7 @@ def small_model(encoder: str, decoder: str, seed: int = 0, **options) -> Predict
     torch.manual_seed(seed)
     if decoder in SAMPLING:
         options = {"num_samples": 40, **options}
-    return Predictor.from_presets(encoder, decoder, registry=PRESETS, **options)
+    return build_predictor(encoder, decoder, registry=PRESETS, **options)
 
 
 @pytest.fixture(scope="module")
@@ -132,13 +132,13 @@ def test_stage_and_options_are_checked():
     with pytest.raises(PluginError, match="stage"):
         small_model("gat2", "mtp").set_stage("warmup")
     with pytest.raises(PluginError, match="num_sample"):
-        Predictor.from_presets("gat2", "pgp", registry=PRESETS, num_sample=3)
+        build_predictor("gat2", "pgp", registry=PRESETS, num_sample=3)
     with pytest.raises(PluginError, match="num_samples"):
-        Predictor.from_presets("gat2", "pgp", registry=PRESETS, num_samples="many")
+        build_predictor("gat2", "pgp", registry=PRESETS, num_samples="many")
 
 
 def test_reference_sizes():
-    model = Predictor.from_presets("gat2", "pgp", registry=PRESETS)
+    model = build_predictor("gat2", "pgp", registry=PRESETS)
     policy = model.decoder.policy
     assert policy.edge_mlp.head.linear.in_features == 98  # [h_motion, h_u, h_v, one-hot type]
     assert model.decoder.attention.num_heads == 32 and model.decoder.attention.embed_dim == 128

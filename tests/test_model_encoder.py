@@ -9,8 +9,9 @@ import pytest
 import torch
 
 from predzoo.data.batch import PROXIMAL, collate
-from predzoo.model import Encoder, EncoderConfig, Predictor
+from predzoo.model import Encoder, EncoderConfig
 from predzoo.model.encoder import AgentNodeAttention, SequenceEncoder
+from predzoo.registry import build_encoder, build_predictor
 from predzoo.schema import SceneSample
 from predzoo.testing import random_batch_samples
 
@@ -27,7 +28,7 @@ def mixed_samples() -> list[SceneSample]:
 @pytest.fixture(scope="module")
 def encoder() -> Encoder:
     torch.manual_seed(0)
-    return Encoder(EncoderConfig()).eval()
+    return build_encoder(EncoderConfig()).eval()
 
 
 def test_shapes_and_padded_rows_are_zero(encoder):
@@ -143,8 +144,8 @@ def test_sample_without_nodes_or_agents_is_finite():
     batch = collate([*random_batch_samples(4, 2), empty])
     for decoder in ("pgp", "goals_lv", "mtp"):
         torch.manual_seed(0)
-        model = Predictor.from_presets("gat2", decoder, num_samples=20) if decoder != "mtp" else None
-        model = model or Predictor.from_presets("gat2", decoder)
+        model = build_predictor("gat2", decoder, num_samples=20) if decoder != "mtp" else None
+        model = model or build_predictor("gat2", decoder)
         for stage in ("pretrain", "finetune"):
             pred = model.set_stage(stage)(batch, generator=torch.Generator().manual_seed(0))
             losses = model.loss(batch, pred)
@@ -159,14 +160,14 @@ def test_sample_without_nodes_or_agents_is_finite():
 @pytest.mark.parametrize("proximal", [True, False])
 def test_proximal_switch_filters_edges(proximal):
     batch = collate(random_batch_samples(0, 2))
-    enc = Encoder(EncoderConfig(proximal_edges=proximal, graph_layer="none", num_layers=1))
+    enc = build_encoder(EncoderConfig(proximal_edges=proximal, graph_layer="none", num_layers=1))
     out = enc(batch)
     assert bool((out.edge_type == PROXIMAL).any()) == proximal
     assert out.edge_index.shape[1] == out.edge_type.shape[0]
 
 
 def test_attention_switch_drops_agent_modules():
-    enc = Encoder(EncoderConfig(agent_attention=False, graph_layer="none", num_layers=1))
+    enc = build_encoder(EncoderConfig(agent_attention=False, graph_layer="none", num_layers=1))
     assert not hasattr(enc, "agent_encoder")
     batch = collate(mixed_samples())
     agents = batch.agent_hist + 5.0

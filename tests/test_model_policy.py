@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from predzoo.data.batch import PROXIMAL, collate
-from predzoo.model import Encoder, EncoderConfig
+from predzoo.model import EncoderConfig
 from predzoo.model.layers import (
     AttentionPool,
     masked_log_softmax,
@@ -25,6 +25,7 @@ from predzoo.model.policy import (
     ground_truth_traversals,
     sample_traversals,
 )
+from predzoo.registry import build_encoder
 from predzoo.testing import random_batch_samples
 
 
@@ -32,7 +33,7 @@ def encode(proximal: bool = True, seed: int = 0):
     torch.manual_seed(seed)
     samples = [*random_batch_samples(seed, 2), *random_batch_samples(seed + 1, 1, depth=2, branching=3)]
     batch = collate(samples)
-    enc = Encoder(EncoderConfig(proximal_edges=proximal))(batch)
+    enc = build_encoder(EncoderConfig(proximal_edges=proximal))(batch)
     return batch, enc, PolicyHeader()(enc)
 
 

@@ -18,21 +18,21 @@ import torch
 from predzoo import hookspecs
 from predzoo.cli import main
 from predzoo.errors import PluginError
-from predzoo.plugins import (
+from predzoo.registry import (
     DISABLE_AUTOLOAD_ENV,
     build_plugin_manager,
-    get_plugin_manager,
-    reset_plugin_manager,
-)
-from predzoo.presets import load_presets
-from predzoo.registry import (
     catalog,
     get_decoder,
     get_decoder_cls,
     get_graph_layer,
+    get_plugin_manager,
     list_datasets,
     list_decoders,
     list_graph_layers,
+    load_presets,
+    packaged_registry,
+    registry_path,
+    reset_plugin_manager,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -307,6 +307,7 @@ def test_registry_toml_presets_and_tables():
 
 def registry_with(tmp_path: Path, text: str) -> Path:
     path = tmp_path / "registry.toml"
+    path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(textwrap.dedent(text))
     return path
 
@@ -353,6 +354,22 @@ def test_registry_found_through_environment(tmp_path, monkeypatch):
         "PREDZOO_REGISTRY", str(registry_with(tmp_path, '[encoder.tiny]\ngraph_layer = "none"\n'))
     )
     assert list(load_presets().encoders) == ["tiny"]
+
+
+def test_registry_lookup_order_ends_at_the_packaged_copy(tmp_path, monkeypatch):
+    monkeypatch.delenv("PREDZOO_REGISTRY", raising=False)
+    monkeypatch.chdir(tmp_path)  # no registry.toml here
+    assert registry_path() == packaged_registry()
+    # the packaged copy is the top-level file itself, not a second copy kept by hand
+    assert packaged_registry().read_bytes() == (ROOT / "registry.toml").read_bytes()
+    assert "gat2" in load_presets().encoders
+    local = registry_with(tmp_path, '[encoder.here]\ngraph_layer = "none"\n')
+    assert registry_path().resolve() == local.resolve() and list(load_presets().encoders) == ["here"]
+    env = registry_with(tmp_path / "elsewhere", '[encoder.env]\ngraph_layer = "none"\n')
+    monkeypatch.setenv("PREDZOO_REGISTRY", str(env))
+    assert list(load_presets().encoders) == ["env"]
+    explicit = registry_with(tmp_path / "explicit", '[encoder.given]\ngraph_layer = "none"\n')
+    assert list(load_presets(explicit).encoders) == ["given"]
 
 
 # --- the command --------------------------------------------------------------------------------------
@@ -416,12 +433,12 @@ def test_example_plugin_installs_and_is_listed():
 
 CONSTVEL_CHECK = """
 import torch
-from predzoo import Predictor
+from predzoo.registry import build_predictor_from_config
 from predzoo.data.batch import collate
 from predzoo.registry import plugin_leaderboard_rows
 from predzoo.testing import random_batch_samples
 batch = collate(random_batch_samples(0, 3))
-model = Predictor.from_config(decoder="constvel")
+model = build_predictor_from_config(decoder="constvel")
 pred = model(batch)
 assert pred.traj.shape == (3, 1, 12, 2) and torch.allclose(pred.probs, torch.ones(3, 1))
 speed = batch.target_hist[:, -1, 2] / 2.0  # metres per 0.5 s step, straight ahead (+y)

@@ -7,6 +7,7 @@ import json
 import pytest
 
 from predzoo.cli import main
+from predzoo.errors import PredzooError
 
 
 @pytest.fixture(scope="module")
@@ -48,3 +49,30 @@ def test_a_finished_run_is_not_overwritten_and_resume_reuses_it(finished, capsys
     before = (out / "gat2-pgp-seed0" / "last.pt").stat().st_mtime_ns
     assert main([*argv, "--resume"]) == 0
     assert (out / "gat2-pgp-seed0" / "last.pt").stat().st_mtime_ns == before, "resume must not retrain"
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--encoder", "nope"], "unknown encoder preset 'nope' (known: gat1, gat2"),
+        (["--decoder", "pgpp"], "did you mean 'pgp'?"),
+        (["--budget", "quik"], "unknown budget 'quik' (known: full, paper, quick, tiny); did you mean 'quick'?"),
+        (["--preset", "ful"], "unknown SUMO-town preset 'ful'"),
+        (["--device", "cuda:7"], "device 'cuda:7'"),
+        (["--device", "gpu"], "unknown device 'gpu'"),
+        (["--seeds", "0"], "--seeds must be at least 1"),
+    ],
+)
+def test_a_bad_name_stops_before_any_work_in_one_line(args, message, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("PREDZOO_HOME", str(tmp_path / "data"))
+    assert main(["run", *args]) == 1
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1
+    assert list(tmp_path.iterdir()) == []  # no simulation, no cache, no run folder
+
+
+def test_debug_shows_the_traceback(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(PredzooError, match="unknown encoder preset"):
+        main(["--debug", "run", "--encoder", "nope"])

@@ -8,13 +8,16 @@ import sys
 
 import pytest
 import torch
+from PIL import Image
 
+from predzoo.checkpoints import BEST, LAST, load_checkpoint
 from predzoo.cli import main
 from predzoo.data.cache import prepare
 from predzoo.data.fixture import VERSION
 from predzoo.errors import PredzooError
 from predzoo.training.config import RunConfig
-from predzoo.training.trainer import BEST, LAST, load_checkpoint, train
+from predzoo.training.tensorboard import EVENTS_DIR
+from predzoo.training.trainer import CURVES, train
 
 TINY = RunConfig(
     encoder="gat2",
@@ -51,6 +54,19 @@ def test_training_runs_both_stages_and_keeps_the_best(uninterrupted):
     assert best["epoch"] == result.best_epoch
     assert result.best_metric == min(h["val_minADE_10"] for h in result.history)
     assert all(h["train_bc"] > 0 for h in result.history)
+
+
+def test_a_run_writes_its_learning_curves(uninterrupted):
+    result, out = uninterrupted
+    with Image.open(out / CURVES) as png:
+        assert png.format == "PNG" and png.size[0] > 600
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(out / EVENTS_DIR))
+    events.Reload()
+    assert {"train/total", "train/bc", "val/minADE_10"} <= set(events.Tags()["scalars"])
+    logged = [e.value for e in events.Scalars("val/minADE_10")]
+    assert logged == pytest.approx([h["val_minADE_10"] for h in result.history])
 
 
 def test_resume_after_a_kill_ends_exactly_like_an_uninterrupted_run(caches, uninterrupted, tmp_path):

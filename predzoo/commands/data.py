@@ -93,13 +93,37 @@ def run_prepare(args: argparse.Namespace) -> int:
     table.add_row("samples written", f"{summary.written:,}")
     for reason, count in sorted(summary.skipped.items()):
         table.add_row(f"skipped: {reason}", f"{count:,}")
-    for note, count in sorted(summary.notes.items()):
-        table.add_row(f"note: {note}", f"{count:,}")
+    for label, text in describe_notes(summary.notes):
+        table.add_row(label, text)
     table.add_row("shards built / reused", f"{summary.shards_built} / {summary.shards_reused}")
     table.add_row("time", f"{summary.seconds:.1f} s")
     table.add_row("bytes per sample", f"{summary.bytes_per_sample / 1024:.1f} KiB")
     console.print(table)
     return 0
+
+
+def describe_notes(notes: dict[str, int]) -> list[tuple[str, str]]:
+    """The preparation notes as table rows: motion states filled with 0 by whom and why, then the rest."""
+    from predzoo.data.annotations import MOTION_GAP_NAMES
+
+    rows, used = [], set()
+    reasons = {"track_start": "at track starts", "time_gap": "after time gaps", "non_finite": "non-finite"}
+    for who in ("target", "agent"):
+        total = notes.get(f"{who}_states", 0)
+        keys = [f"{who}_motion_filled_{name}" for name in MOTION_GAP_NAMES.values()]
+        used.update([f"{who}_states", *keys])
+        if not total:
+            continue
+        filled = sum(notes.get(k, 0) for k in keys)
+        parts = ", ".join(
+            f"{notes.get(k, 0):,} {reasons[name]}"
+            for k, name in zip(keys, MOTION_GAP_NAMES.values(), strict=True)
+        )
+        rows.append(
+            (f"{who} motion states filled with 0", f"{filled:,} of {total:,} ({filled / total:.1%}): {parts}")
+        )
+    rows += [(f"note: {k}", f"{v:,}") for k, v in sorted(notes.items()) if k not in used]
+    return rows
 
 
 def run_fixture(args: argparse.Namespace) -> int:

@@ -28,9 +28,9 @@ from typing import Any
 from rich.console import Console
 from rich.markdown import Markdown
 
+from predzoo.commands.checks import check_training_args
 from predzoo.commands.data import progress_bar
 from predzoo.errors import PredzooError
-from predzoo.training.budgets import BUDGETS
 
 console = Console()
 
@@ -55,7 +55,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--budget",
         default="quick",
-        choices=sorted(BUDGETS),
         help="training budget: tiny (smoke test), quick (2 CPU cores), full (workstation), "
         "paper (the paper's schedule, for real nuScenes on a GPU); default quick",
     )
@@ -153,6 +152,7 @@ def leaderboard_command(args: argparse.Namespace) -> int:
         written = write_report(plan, records, args.out, shards)
         return _summary(args.out, records, written)
 
+    check_training_args(args)
     shard = parse_shard(args.shard)
     source, preset = _source(args)
     overrides = {k: getattr(args, k) for k in OVERRIDES if getattr(args, k) is not None}

@@ -9,8 +9,7 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
-from predzoo.plugins import get_plugin_manager
-from predzoo.registry import list_components
+from predzoo.registry import get_plugin_manager, list_components
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -67,8 +66,7 @@ def component_rows() -> list[dict[str, Any]]:
 def parameter_counts(registry: str | None = None) -> dict[str, dict[str, int | str]]:
     """``{encoder preset: {decoder preset: trainable parameters}}``; a failing build gives its error."""
     from predzoo.errors import PredzooError
-    from predzoo.model import Predictor
-    from predzoo.presets import load_presets
+    from predzoo.registry import build_predictor, load_presets
 
     presets = load_presets(registry)
     counts: dict[str, dict[str, int | str]] = {}
@@ -76,7 +74,7 @@ def parameter_counts(registry: str | None = None) -> dict[str, dict[str, int | s
         counts[enc] = {}
         for dec in presets.decoders:
             try:
-                counts[enc][dec] = Predictor.from_presets(enc, dec, registry=presets).num_parameters()
+                counts[enc][dec] = build_predictor(enc, dec, registry=presets).num_parameters()
             except (PredzooError, ValueError, TypeError) as exc:
                 counts[enc][dec] = f"error: {exc}"
     return counts

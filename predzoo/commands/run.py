@@ -18,6 +18,7 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
+from predzoo.commands.checks import check_model, check_training_args
 from predzoo.commands.data import progress_bar, synth_progress
 from predzoo.errors import PredzooError
 from predzoo.training.budgets import BUDGETS, budget
@@ -40,9 +41,7 @@ TABLE_METRICS = (
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--encoder", default="gat2", help="encoder preset of registry.toml (default gat2)")
     p.add_argument("--decoder", default="pgp", help="decoder preset of registry.toml (default pgp)")
-    p.add_argument(
-        "--budget", default="quick", choices=sorted(BUDGETS), help="training budget (default quick)"
-    )
+    p.add_argument("--budget", default="quick", help=f"training budget: {', '.join(BUDGETS)} (default quick)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--pretrain-epochs", type=int, default=None)
     p.add_argument("--finetune-epochs", type=int, default=None)
@@ -52,7 +51,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--num-samples", type=int, default=None, help="traversal samples per target (decoder option)"
     )
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:N (default cpu)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
 
 
@@ -128,6 +127,8 @@ class TrainingView:
 def train_command(args: argparse.Namespace) -> int:
     from predzoo.training.trainer import init_distributed, train
 
+    check_training_args(args)
+    check_model(args.encoder, args.decoder)
     distributed = init_distributed()
     run = run_config_from_args(args)
     import torch.distributed as dist
@@ -159,6 +160,13 @@ def run_command(args: argparse.Namespace) -> int:
     from predzoo.evaluation.report import evaluate_run, format_table
     from predzoo.training.trainer import train
 
+    check_training_args(args)
+    check_model(args.encoder, args.decoder)
+    if args.dataroot is not None and not args.dataroot.is_dir():
+        what = "is not a folder" if args.dataroot.exists() else "does not exist"
+        raise PredzooError(f"--dataroot {args.dataroot} {what}")
+    if len(args.splits.split(",")) != 3:
+        raise PredzooError(f"--splits needs three comma-separated split names, got {args.splits!r}")
     with progress_bar() as bar:
         if args.dataroot is None:
             task = bar.add_task("SUMO-town", total=100)

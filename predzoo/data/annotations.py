@@ -19,6 +19,11 @@ import numpy as np
 from nuscenes.nuscenes import NuScenes
 
 UNKNOWN, VEHICLE, PEDESTRIAN = 0, 1, 2
+#: why an annotation's motion state (speed, acceleration, yaw rate) is undefined, in ``motion_gap``:
+#: defined; the first (or, for acceleration, second) annotation of its track; the previous annotation is
+#: more than ``max_time_diff`` old; a non-finite pose or time in the tables.
+MOTION_OK, TRACK_START, TIME_GAP, NON_FINITE = 0, 1, 2, 3
+MOTION_GAP_NAMES = {TRACK_START: "track_start", TIME_GAP: "time_gap", NON_FINITE: "non_finite"}
 #: the devkit's slack on a time window (``nuscenes.prediction.helper.BUFFER``), seconds
 BUFFER = 0.15
 
@@ -35,6 +40,28 @@ def angle_diff_array(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.where(d > np.pi, d - 2 * np.pi, d)
 
 
+def _motion_gaps(
+    has_prev: np.ndarray,
+    ok: np.ndarray,
+    prev: np.ndarray,
+    speed: np.ndarray,
+    accel: np.ndarray,
+    yaw_rate: np.ndarray,
+) -> np.ndarray:
+    """Why each row's motion state is undefined (see ``MOTION_GAP_NAMES``); ``MOTION_OK`` where it is not.
+
+    Acceleration needs the previous speed too, so a row whose own speed is fine inherits its previous
+    row's reason (the second annotation of a track is a track start for its acceleration).
+    """
+    own = np.where(
+        ~has_prev,
+        TRACK_START,
+        np.where(~ok, TIME_GAP, np.where(np.isfinite(speed) & np.isfinite(yaw_rate), MOTION_OK, NON_FINITE)),
+    ).astype(np.int8)
+    inherited = np.where(own[prev] != MOTION_OK, own[prev], NON_FINITE).astype(np.int8)
+    return np.where(own != MOTION_OK, own, np.where(np.isfinite(accel), MOTION_OK, inherited)).astype(np.int8)
+
+
 @dataclass
 class AnnotationIndex:
     """Flat per-annotation arrays (M rows) and the lookups preparation needs."""
@@ -48,6 +75,7 @@ class AnnotationIndex:
     speed: np.ndarray  # (M,) float64, NaN as the devkit
     accel: np.ndarray
     yaw_rate: np.ndarray
+    motion_gap: np.ndarray  # (M,) int8: MOTION_OK, TRACK_START, TIME_GAP or NON_FINITE
     keys: np.ndarray  # (M,) bytes "instance_sample", sorted
     key_rows: np.ndarray  # (M,) row of each sorted key
     samples: np.ndarray  # (S,) bytes sample tokens, sorted
@@ -95,6 +123,7 @@ class AnnotationIndex:
             speed = np.where(ok, np.linalg.norm(xy - xy[p], axis=1) / dt, np.nan)
             yaw_rate = np.where(ok, angle_diff_array(yaw, yaw[p]) / dt, np.nan)
             accel = np.where(ok, (speed - speed[p]) / dt, np.nan)
+        motion_gap = _motion_gaps(has_prev, ok, p, speed, accel, yaw_rate)
 
         keys = np.array([f"{a['instance_token']}_{a['sample_token']}" for a in anns], dtype=np.bytes_)
         key_order = np.argsort(keys, kind="stable")
@@ -117,6 +146,7 @@ class AnnotationIndex:
             speed=speed,
             accel=accel,
             yaw_rate=yaw_rate,
+            motion_gap=motion_gap,
             keys=keys[key_order],
             key_rows=key_order.astype(np.int64),
             samples=samples,
@@ -178,3 +208,22 @@ class AnnotationIndex:
             valid = (cur >= 0) & (slot >= 0) & (slot < steps - 1)
             out[np.flatnonzero(valid), slot[valid]] = cur[valid]
         return out
+
+
+def motion_notes(valid: np.ndarray, gaps: np.ndarray) -> dict[str, int]:
+    """Counts of one sample's history states, and of those filled with 0 by reason.
+
+    :param valid: ``(1 + A, T)`` which history slots hold an annotation; row 0 is the target.
+    :param gaps: ``(1 + A, T)`` :data:`MOTION_GAP_NAMES` code of each slot's annotation.
+    :returns: ``target_states``, ``agent_states`` and ``{target,agent}_motion_filled_{reason}`` (only
+        non-zero counts). ``track_start`` is expected in every dataset (the devkit has no speed for a
+        track's first annotation); ``time_gap`` and ``non_finite`` point at holes or NaN in the tables.
+    """
+    notes = {"target_states": int(valid[0].sum()), "agent_states": int(valid[1:].sum())}
+    for who, rows in (("target", slice(0, 1)), ("agent", slice(1, None))):
+        filled = gaps[rows][valid[rows]]
+        for code, name in MOTION_GAP_NAMES.items():
+            count = int((filled == code).sum())
+            if count:
+                notes[f"{who}_motion_filled_{name}"] = count
+    return notes

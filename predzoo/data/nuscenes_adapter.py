@@ -26,7 +26,7 @@ from nuscenes.nuscenes import NuScenes
 from nuscenes.prediction import PredictHelper
 
 from predzoo.config import SceneConfig
-from predzoo.data.annotations import PEDESTRIAN, AnnotationIndex
+from predzoo.data.annotations import PEDESTRIAN, AnnotationIndex, motion_notes
 from predzoo.data.lane_graph import MapLaneGraph
 from predzoo.data.nuscenes_writer import TABLES
 from predzoo.errors import DatarootError
@@ -114,7 +114,7 @@ class NuScenesAdapter:
 
     # -- one sample ----------------------------------------------------------------------------------
     def build(self, token: str) -> tuple[SceneSample, Counter]:
-        """The sample for ``instance_sample`` token, and notes to count (``nan_motion``, ``no_history``, …).
+        """The sample for ``instance_sample`` token, and notes to count (see :func:`motion_notes`, ``no_history``).
 
         Raises :class:`SkipSample` for a target that cannot be used (no annotation, short or non-finite
         future, no lane node within the extent).
@@ -155,9 +155,7 @@ class NuScenesAdapter:
         feats = np.zeros((*hist_rows.shape, 6), np.float64)
         feats[..., :2] = _local(idx.xy[h], origin_xy, rot)
         motion = np.stack([idx.speed[h], idx.accel[h], idx.yaw_rate[h]], axis=-1)
-        nan = ~np.isfinite(motion) & valid[..., None]
-        if nan.any():
-            notes["nan_motion"] += 1
+        notes.update(motion_notes(valid, idx.motion_gap[h]))
         feats[..., 2:5] = np.where(np.isfinite(motion), motion, 0.0)
         feats[..., 5] = (idx.category[h] == PEDESTRIAN).astype(np.float64)
         feats[~valid] = 0.0

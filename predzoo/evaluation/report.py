@@ -5,31 +5,20 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import torch
 
+from predzoo.checkpoints import load_model
 from predzoo.data.dataset import CacheDataset, make_loader
 from predzoo.evaluation.baselines import constant_velocity
 from predzoo.evaluation.evaluate import predictions
 from predzoo.evaluation.maps import EvalMaps
 from predzoo.evaluation.metrics import MetricAccumulator, format_table
 from predzoo.pipeline import DataSource
-from predzoo.training.config import RunConfig
-from predzoo.training.trainer import BEST, build_model, load_checkpoint
 
 PLOTS = 4
 
 __all__ = ["evaluate_run", "format_table"]
-
-
-def load_model(run_dir: Path, which: str = BEST) -> tuple[Any, dict[str, Any]]:
-    """The model of a run folder, with the weights of ``best.pt`` (or ``last.pt``)."""
-    ckpt = load_checkpoint(run_dir / which)
-    run = RunConfig.from_dict(ckpt["run"])
-    model = build_model(run)
-    model.load_state_dict(ckpt["model"])
-    return model, ckpt
 
 
 def evaluate_run(

@@ -22,10 +22,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from predzoo.errors import PredzooError
-from predzoo.options import did_you_mean
+from predzoo.errors import PredzooError, did_you_mean
+from predzoo.leaderboard_rows import LeaderboardRow, LeaderboardTable
 from predzoo.pipeline import DataSource
-from predzoo.presets import LeaderboardRow, LeaderboardTable, Presets, load_presets, registry_path
+from predzoo.registry import Presets, load_presets, registry_path
 
 #: the paper's main columns (Tables 2 and 3) and diversity columns (Tables 4 and 5), accumulator keys.
 MAIN_METRICS: tuple[str, ...] = ("minADE_5", "minADE_10", "MissRate_2_5", "MissRate_2_10", "OffRoadRate")

@@ -134,10 +134,11 @@ def work(spec: dict[str, Any], run_dir: Path) -> dict[str, Any]:
     """Train (or continue) and evaluate one run; returns its metrics."""
     import torch
 
+    from predzoo.checkpoints import LAST
     from predzoo.evaluation.report import evaluate_run
     from predzoo.leaderboard.plan import DataSpec
     from predzoo.training.config import RunConfig
-    from predzoo.training.trainer import LAST, train
+    from predzoo.training.trainer import train
 
     if spec.get("threads"):
         torch.set_num_threads(int(spec["threads"]))

@@ -13,9 +13,9 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor, nn
 
+from predzoo.checked_config import build_config, config_dict
 from predzoo.errors import PluginError
 from predzoo.model.types import EncoderOutput, Prediction, Targets
-from predzoo.options import build_config, config_dict
 
 
 @dataclass(frozen=True)

@@ -113,22 +113,17 @@ class Encoder(nn.Module):
 
     Args:
         config: an :class:`EncoderConfig` (the switches of paper Table 2).
-        graph_layer: the graph layer class; looked up in the registry by ``config.graph_layer`` if omitted.
+        graph_layer: the graph layer class for the slot (``config.graph_layer`` names it; the registry
+            resolves the name: :func:`predzoo.registry.build_encoder`).
 
     Shapes:
         - **input:** a batch of B samples, N padded nodes, A padded agents
         - **output:** h_motion ``(B, 32)``, node encodings ``(B, N, 32)`` (padded rows zero)
     """
 
-    def __init__(
-        self, config: EncoderConfig | None = None, graph_layer: type[GraphLayer] | None = None
-    ) -> None:
+    def __init__(self, config: EncoderConfig, graph_layer: type[GraphLayer]) -> None:
         super().__init__()
-        self.config = cfg = config or EncoderConfig()
-        if graph_layer is None:
-            from predzoo.registry import get_graph_layer_cls
-
-            graph_layer = get_graph_layer_cls(cfg.graph_layer)
+        self.config = cfg = config
         d = cfg.hidden_dim
         self.target_encoder = SequenceEncoder(cfg.target_features, cfg.embed_dim, d)
         self.node_encoder = SequenceEncoder(cfg.node_features, cfg.embed_dim, d)

@@ -7,12 +7,12 @@ from typing import Any, Literal
 import torch
 from torch import Tensor, nn
 
+from predzoo.checked_config import config_dict
 from predzoo.data.batch import Batch
 from predzoo.errors import PluginError
 from predzoo.model.base import Decoder
-from predzoo.model.encoder import Encoder, EncoderConfig
+from predzoo.model.encoder import Encoder
 from predzoo.model.types import EncoderOutput, Prediction, Targets
-from predzoo.options import config_dict
 
 Stage = Literal["pretrain", "finetune"]
 STAGES: tuple[str, ...] = ("pretrain", "finetune")
@@ -23,7 +23,7 @@ class Predictor(nn.Module):
 
     Usage::
 
-        model = Predictor.from_presets("gat2", "pgp")       # registry.toml presets
+        model = build_predictor("gat2", "pgp")              # predzoo.registry: registry.toml presets
         model.set_stage("pretrain")                          # decode along ground-truth traversals
         pred = model(batch, generator=g)                     # Prediction: traj (B,K,12,2), probs (B,K)
         losses = model.loss(batch, pred)                     # {"reg": …, "bc": …, "total": …}
@@ -45,42 +45,6 @@ class Predictor(nn.Module):
         self.decoder = decoder
         self.stage: Stage = "finetune"
         self.set_stage(stage)
-
-    @classmethod
-    def from_config(
-        cls,
-        encoder: EncoderConfig | None = None,
-        decoder: str = "pgp",
-        stage: Stage = "finetune",
-        **options: Any,
-    ) -> Predictor:
-        """Build from an :class:`EncoderConfig` and a decoder plugin name with ``options``."""
-        from predzoo.registry import get_decoder  # lazy: the registry imports the model package
-
-        enc = Encoder(encoder)
-        return cls(enc, get_decoder(decoder, enc.dims, **options), stage)
-
-    @classmethod
-    def from_presets(
-        cls,
-        encoder: str = "gat2",
-        decoder: str = "pgp",
-        *,
-        registry: Any = None,
-        stage: Stage = "finetune",
-        **options: Any,
-    ) -> Predictor:
-        """Build from ``registry.toml`` preset names; ``options`` override the decoder preset's values.
-
-        :param registry: a :class:`~predzoo.presets.Presets`, or a path to a ``registry.toml``.
-        """
-        from predzoo.presets import Presets, load_presets
-        from predzoo.registry import get_decoder  # lazy: the registry imports the model package
-
-        presets = registry if isinstance(registry, Presets) else load_presets(registry)
-        enc = Encoder(presets.encoder(encoder).config)
-        preset = presets.decoder(decoder)
-        return cls(enc, get_decoder(preset.plugin, enc.dims, **{**preset.options, **options}), stage)
 
     def set_stage(self, stage: Stage) -> Predictor:
         """Switch between pre-training on ground-truth traversals and fine-tuning on sampled ones."""

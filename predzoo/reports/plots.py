@@ -22,6 +22,7 @@ from matplotlib.collections import LineCollection
 from matplotlib.colors import ListedColormap, Normalize
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
+from matplotlib.ticker import MaxNLocator
 
 from predzoo.evaluation.metrics import Results, as_numpy, summarize
 from predzoo.schema import SceneSample
@@ -315,6 +316,52 @@ def plot_metrics_bars(
         ax.set_visible(False)
     if title:
         fig.suptitle(title, fontsize=10)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, format="png")
+    return path
+
+
+#: validation metrics drawn beside the losses on a learning-curve figure, when logged.
+CURVE_METRICS = ("val_minADE_10", "val_minADE_5", "val_MissRate_2_10", "val_OffRoadRate")
+
+
+@_default_style
+def plot_learning_curves(history: Sequence[Mapping[str, float]], path: str | Path, title: str = "") -> Path:
+    """Training losses and validation metrics per epoch (one panel each), the stage switch marked.
+
+    :param history: one record per epoch, as ``log.jsonl`` holds them (``epoch``, ``stage``,
+        ``train_<loss>``, ``val_<metric>``).
+    """
+    epochs = np.array([h["epoch"] for h in history])
+    losses = sorted({k for h in history for k in h if k.startswith("train_") and k != "train_seconds"})
+    metrics = [m for m in CURVE_METRICS if any(m in h for h in history)]
+    panels = [*losses, *metrics]
+    cols = min(3, max(1, len(panels)))
+    rows = -(-len(panels) // cols)
+    fig = Figure(figsize=(3.4 * cols, 0.8 + 2.5 * rows), dpi=110, layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(rows, cols, squeeze=False)
+    switch = next((h["epoch"] for h in history if h.get("stage") == "finetune"), None)
+    for ax, key in zip(axes.flat, panels, strict=False):
+        values = np.array([h.get(key, np.nan) for h in history], float)
+        ax.plot(epochs, values, marker="o", ms=3, lw=1.2, color="C0" if key.startswith("train_") else "C1")
+        if key.startswith("val_") and np.isfinite(values).any():
+            best = int(np.nanargmin(values))
+            ax.plot(
+                epochs[best], values[best], marker="*", ms=9, color="C3", label=f"best {values[best]:.3g}"
+            )
+            ax.legend(fontsize=7, loc="upper right")
+        if switch is not None and switch > epochs.min():
+            ax.axvline(switch - 0.5, color="grey", lw=0.8, ls="--")
+        ax.set_title(key.replace("train_", "train ").replace("val_", "val "), fontsize=9)
+        ax.set_xlabel("epoch", fontsize=7)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.tick_params(labelsize=7)
+        ax.grid(True, lw=0.3, alpha=0.5)
+    for ax in list(axes.flat)[len(panels) :]:
+        ax.set_visible(False)
+    fig.suptitle(title or "learning curves (dashed: pre-training → fine-tuning)", fontsize=10)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, format="png")

@@ -26,18 +26,22 @@ from torch import nn
 from torch.utils.data import DistributedSampler
 
 from predzoo import __version__
+from predzoo.checkpoints import BEST, LAST, build_model, load_checkpoint, save_atomic
 from predzoo.data.batch import Batch
 from predzoo.data.dataset import CacheDataset, make_loader
 from predzoo.errors import PredzooError
 from predzoo.model.predictor import Predictor
+from predzoo.reports.plots import plot_learning_curves
 from predzoo.seeding import step_generator
 from predzoo.training.config import RunConfig
+from predzoo.training.tensorboard import open_event_log
 
-LAST, BEST = "last.pt", "best.pt"
 #: the validation metric that picks the best checkpoint (lower is better)
 SELECT_METRIC = "minADE_10"
 
 Event = dict[str, Any]
+#: the learning-curve figure of a run folder, redrawn every epoch.
+CURVES = "curves.png"
 
 
 class _LossStep(nn.Module):
@@ -58,51 +62,6 @@ class TrainResult:
     best_metric: float
     history: list[dict[str, Any]] = field(default_factory=list)
     seconds: float = 0.0
-
-
-def save_atomic(obj: Any, path: Path) -> None:
-    """``torch.save`` to a temporary name, then rename: a killed run never leaves half a checkpoint."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
-def load_checkpoint(path: str | Path, run: RunConfig | None = None) -> dict[str, Any]:
-    """Load a checkpoint, refusing one written for another model or run config."""
-    path = Path(path)
-    if not path.is_file():
-        raise PredzooError(f"no checkpoint at {path}")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:  # torch raises several types for a damaged file
-        raise PredzooError(f"checkpoint {path} cannot be read ({exc.__class__.__name__}: {exc})") from exc
-    if not isinstance(ckpt, dict) or "model" not in ckpt or "run" not in ckpt:
-        raise PredzooError(f"{path} is not a predzoo checkpoint")
-    if run is not None and ckpt["run"] != run.to_dict():
-        theirs = RunConfig.from_dict(ckpt["run"])
-        diff = [k for k, v in run.to_dict().items() if ckpt["run"].get(k) != v and k != "num_workers"]
-        if diff:
-            raise PredzooError(
-                f"checkpoint {path} belongs to another run ({theirs.encoder}+{theirs.decoder}); differing: {', '.join(diff)}"
-            )
-    return ckpt
-
-
-def build_model(run: RunConfig) -> Predictor:
-    """The run's model, its parameters initialised from the run's seed."""
-    import dataclasses
-
-    from predzoo.presets import load_presets
-    from predzoo.registry import get_decoder_cls
-
-    options = dict(run.decoder_options)
-    if run.num_samples:
-        presets = load_presets()
-        plugin = presets.decoder(run.decoder).plugin if run.decoder in presets.decoders else run.decoder
-        if "num_samples" in {f.name for f in dataclasses.fields(get_decoder_cls(plugin).Config)}:
-            options.setdefault("num_samples", run.num_samples)
-    torch.manual_seed(run.seed)
-    return Predictor.from_presets(run.encoder, run.decoder, **options)
 
 
 def _world() -> tuple[int, int]:
@@ -143,7 +102,8 @@ def train(
     """Train ``run`` on ``train_cache``, validate on ``val_cache`` each epoch, write under ``out_dir``.
 
     ``out_dir`` receives ``last.pt`` (every epoch), ``best.pt`` (lowest validation minADE_10),
-    ``log.jsonl`` and ``run.json``. With ``resume`` a matching ``last.pt`` is continued; without it an
+    ``log.jsonl``, ``curves.png`` (losses and validation metrics per epoch), ``run.json``, and
+    ``tensorboard/`` event files when the ``tensorboard`` package is installed. With ``resume`` a matching ``last.pt`` is continued; without it an
     existing ``last.pt`` is an error, so finished work is never overwritten by accident.
     """
     t0 = time.perf_counter()
@@ -194,6 +154,7 @@ def train(
     if world > 1:
         step_module = nn.parallel.DistributedDataParallel(step_module, find_unused_parameters=True)
 
+    events = open_event_log(out, start_epoch) if rank == 0 else None
     emit({"event": "start", "epochs": run.epochs, "steps_per_epoch": len(loader), "start_epoch": start_epoch})
     for epoch in range(start_epoch, run.epochs):
         stage = run.stage_of(epoch)
@@ -259,9 +220,16 @@ def train(
             save_atomic(ckpt, last)  # last, so that a kill between the two never loses the best
             with open(out / "log.jsonl", "a") as log:
                 log.write(json.dumps({**record, **timing}) + "\n")
+            plot_learning_curves(
+                history, out / CURVES, title=f"{run.encoder} + {run.decoder}, seed {run.seed}"
+            )
+            if events is not None:
+                events.epoch({**record, **timing})
         if world > 1:
             dist.barrier()
         emit({"event": "epoch", **record})
+    if events is not None:
+        events.close()
     return TrainResult(out, best_epoch, best_metric, history, time.perf_counter() - t0)
 
 

@@ -8,8 +8,10 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from predzoo.errors import PredzooError
 
-class SumoError(RuntimeError):
+
+class SumoError(PredzooError, RuntimeError):
     """A SUMO tool is missing or failed; the message carries the tool's own stderr."""
 
 

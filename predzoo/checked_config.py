@@ -8,23 +8,16 @@ or ``encoder.gat2: unknown key 'num_layer' (known: ...; did you mean 'num_layers
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import types
 import typing
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 from typing import Any, Literal, TypeVar, Union
 
-from predzoo.errors import PluginError
+from predzoo.errors import PluginError, did_you_mean
 
 C = TypeVar("C")
 
 _MISSING = object()
-
-
-def did_you_mean(name: str, known: Iterable[str]) -> str:
-    """``"; did you mean 'x'?"`` when a known name is close to ``name``, else ``""``."""
-    close = difflib.get_close_matches(name, list(known), n=1, cutoff=0.6)
-    return f"; did you mean '{close[0]}'?" if close else ""
 
 
 def describe_type(tp: Any) -> str:

@@ -20,53 +20,28 @@ Layout (see the file itself for the paper's settings)::
 Every key is checked: an unknown key, an unknown plugin or preset name, or a value of the wrong type is a
 ``PluginError`` naming the key, e.g. ``registry.toml: encoder.gat2.num_layers: expected int, got str``.
 Where it is read from: an explicit path, else ``$PREDZOO_REGISTRY``, else ``./registry.toml``, else the
-one at the root of the predzoo checkout.
+copy packaged with predzoo (``predzoo/registry/registry.toml``, a link to the checkout's top-level
+``registry.toml`` that the wheel stores as a file, so there is one source).
 """
 
 from __future__ import annotations
 
+import importlib.resources
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import tomllib
 
-from predzoo.errors import PluginError
-from predzoo.options import build_config, config_dict, did_you_mean
+from predzoo.checked_config import build_config, config_dict
+from predzoo.errors import PluginError, did_you_mean
+from predzoo.leaderboard_rows import LeaderboardRow, LeaderboardTable
+from predzoo.model.encoder import EncoderConfig
+from predzoo.registry.components import get_component, get_decoder
 
 REGISTRY_ENV = "PREDZOO_REGISTRY"
 REGISTRY_FILE = "registry.toml"
-
-
-@dataclass(frozen=True)
-class LeaderboardRow:
-    """One row of a leaderboard table: a combination to train and score, and how to label it.
-
-    ``encoder`` names an encoder preset; ``decoder`` a decoder preset of ``registry.toml`` or, for rows
-    that plugins add, a decoder plugin name (built with its defaults).
-    """
-
-    table: str
-    encoder: str
-    decoder: str
-    label: str | None = None
-    #: the paper's reported values for this row, by metric name, for side-by-side reports.
-    paper: dict[str, float] = field(default_factory=dict)
-
-    @property
-    def title(self) -> str:
-        return self.label or f"{self.encoder} + {self.decoder}"
-
-
-@dataclass(frozen=True)
-class LeaderboardTable:
-    name: str
-    caption: str
-    metrics: tuple[str, ...]
-    rows: tuple[LeaderboardRow, ...]
-    #: where it comes from in the paper, e.g. "Table 2".
-    source: str | None = None
 
 
 @dataclass(frozen=True)
@@ -84,8 +59,6 @@ class DecoderPreset:
     description: str = ""
 
     def build(self, dims: Any = None) -> Any:
-        from predzoo.registry import get_decoder
-
         return get_decoder(self.plugin, dims, **self.options)
 
 
@@ -131,7 +104,13 @@ def registry_path(path: str | Path | None = None) -> Path:
     here = Path.cwd() / REGISTRY_FILE
     if here.is_file():
         return here
-    return Path(__file__).resolve().parents[1] / REGISTRY_FILE
+    return packaged_registry()
+
+
+def packaged_registry() -> Path:
+    """The ``registry.toml`` shipped inside the package (package data, found with ``importlib.resources``)."""
+    resource = importlib.resources.files("predzoo.registry") / REGISTRY_FILE
+    return Path(str(resource))
 
 
 class _Checker:
@@ -171,8 +150,6 @@ class _Checker:
             raise PluginError(f"{self.path.name}: {exc}") from None
 
     def component(self, kind: str, name: str, where: str) -> Any:
-        from predzoo.registry import get_component
-
         try:
             return get_component(kind, name).cls
         except PluginError as exc:
@@ -185,8 +162,6 @@ def load_presets(path: str | Path | None = None, *, check_plugins: bool = True) 
     :param check_plugins: also check plugin names and plugin options against the registry (needs the
         plugins to load); ``False`` checks the file's own structure only.
     """
-    from predzoo.model.encoder import EncoderConfig
-
     path = registry_path(path)
     try:
         data = tomllib.loads(path.read_text())

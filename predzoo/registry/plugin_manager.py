@@ -69,7 +69,7 @@ class PluginManager(pluggy.PluginManager):
         self.add_hookspecs(hookspecs)
         self.infos: dict[str, PluginInfo] = {}
         self.failures: list[PluginInfo] = []
-        #: component catalogue built by :mod:`predzoo.registry`; dropped whenever plugins change.
+        #: component catalogue built by :mod:`predzoo.registry.components`; dropped whenever plugins change.
         self.catalog: Any = None
 
     def register(self, plugin: object, name: str | None = None) -> str | None:

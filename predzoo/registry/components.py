@@ -1,4 +1,4 @@
-"""Look up components by name, torchvision style: discover, look up, build.
+"""Registered plugin classes by name, torchvision style: discover, look up, build.
 
 >>> list_decoders()
 ['goals_lv', 'lv_only', 'mtp', 'pgp', 'traversal_only']
@@ -6,8 +6,8 @@
 1000
 >>> decoder = get_decoder("pgp", num_samples=200)
 
-Components come from the plugins' ``predzoo_register_*`` hooks (:mod:`predzoo.hookspecs`); each hook is
-called once per plugin manager. A name registered twice is an error naming both providers, never "last
+Components come from the plugins' ``predzoo_register_*`` hooks (:mod:`predzoo.hookspecs`), called once
+per plugin manager (:mod:`predzoo.registry.plugin_manager`). A name registered twice is an error naming both providers, never "last
 one wins"; an unknown name is an error listing the known ones.
 """
 
@@ -20,11 +20,10 @@ from dataclasses import dataclass
 from typing import Any
 
 from predzoo.data.adapter import DatasetAdapter
-from predzoo.errors import PluginError
+from predzoo.errors import PluginError, did_you_mean
+from predzoo.leaderboard_rows import LeaderboardRow
 from predzoo.model.base import Decoder, EncoderDims, GraphLayer
-from predzoo.options import did_you_mean
-from predzoo.plugins import PluginInfo, PluginManager, get_plugin_manager
-from predzoo.presets import LeaderboardRow
+from predzoo.registry.plugin_manager import PluginInfo, PluginManager, get_plugin_manager
 
 #: kind → (hook name, base class, plural used in messages)
 KINDS: dict[str, tuple[str, type, str]] = {

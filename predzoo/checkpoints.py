@@ -1,0 +1,72 @@
+"""Checkpoints: the one place that writes, reads and rebuilds a run's model, for training and evaluation.
+
+A checkpoint is a dict saved with ``torch.save``: the model's and optimiser's state, the epoch, the best
+validation metric so far, the history, and the run's :class:`~predzoo.training.config.RunConfig` as a
+dict, from which :func:`build_model` rebuilds the same architecture (through the registry) before the
+weights are loaded.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from predzoo.errors import PredzooError
+from predzoo.model.predictor import Predictor
+from predzoo.registry import build_predictor, get_decoder_cls, load_presets
+from predzoo.training.config import RunConfig
+
+#: file names inside a run folder: every epoch, and the best on the validation metric.
+LAST, BEST = "last.pt", "best.pt"
+
+
+def save_atomic(obj: Any, path: Path) -> None:
+    """``torch.save`` to a temporary name, then rename: a killed run never leaves half a checkpoint."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str | Path, run: RunConfig | None = None) -> dict[str, Any]:
+    """Load a checkpoint, refusing one written for another model or run config."""
+    path = Path(path)
+    if not path.is_file():
+        raise PredzooError(f"no checkpoint at {path}")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # torch raises several types for a damaged file
+        raise PredzooError(f"checkpoint {path} cannot be read ({exc.__class__.__name__}: {exc})") from exc
+    if not isinstance(ckpt, dict) or "model" not in ckpt or "run" not in ckpt:
+        raise PredzooError(f"{path} is not a predzoo checkpoint")
+    if run is not None and ckpt["run"] != run.to_dict():
+        theirs = RunConfig.from_dict(ckpt["run"])
+        diff = [k for k, v in run.to_dict().items() if ckpt["run"].get(k) != v and k != "num_workers"]
+        if diff:
+            raise PredzooError(
+                f"checkpoint {path} belongs to another run ({theirs.encoder}+{theirs.decoder}); differing: {', '.join(diff)}"
+            )
+    return ckpt
+
+
+def build_model(run: RunConfig) -> Predictor:
+    """The run's model, its parameters initialised from the run's seed."""
+    options = dict(run.decoder_options)
+    if run.num_samples:
+        presets = load_presets()
+        plugin = presets.decoder(run.decoder).plugin if run.decoder in presets.decoders else run.decoder
+        if "num_samples" in {f.name for f in dataclasses.fields(get_decoder_cls(plugin).Config)}:
+            options.setdefault("num_samples", run.num_samples)
+    torch.manual_seed(run.seed)
+    return build_predictor(run.encoder, run.decoder, **options)
+
+
+def load_model(run_dir: str | Path, which: str = BEST) -> tuple[Predictor, dict[str, Any]]:
+    """The model of a run folder with the weights of ``best.pt`` (or ``last.pt``), and its checkpoint."""
+    ckpt = load_checkpoint(Path(run_dir) / which)
+    model = build_model(RunConfig.from_dict(ckpt["run"]))
+    model.load_state_dict(ckpt["model"])
+    return model, ckpt

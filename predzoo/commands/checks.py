@@ -1,0 +1,87 @@
+"""Every name a command takes, checked before any work starts.
+
+A misspelt encoder must not cost a SUMO-town simulation and three caches first, nor leave an empty run
+folder behind: each command calls these checks right after parsing, and each failure is one line that
+lists the known names and, when one is close, suggests it.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Iterable
+
+from predzoo.errors import PredzooError, did_you_mean
+
+
+def check_choice(what: str, value: str, known: Iterable[str]) -> str:
+    """``value`` if it is one of ``known``; else a :class:`PredzooError` naming them all."""
+    names = sorted(known)
+    if value not in names:
+        raise PredzooError(
+            f"unknown {what} '{value}' (known: {', '.join(names) or 'none'}){did_you_mean(value, names)}"
+        )
+    return value
+
+
+def check_budget(name: str) -> str:
+    from predzoo.training.budgets import BUDGETS
+
+    return check_choice("budget", name, BUDGETS)
+
+
+def check_sumo_preset(name: str) -> str:
+    from predzoo.data.sumo_town.presets import PRESETS
+
+    return check_choice("SUMO-town preset", name, PRESETS)
+
+
+def check_model(encoder: str, decoder: str, registry: str | None = None) -> None:
+    """The encoder preset and the decoder (a preset of ``registry.toml`` or a decoder plugin) exist."""
+    from predzoo.registry import list_decoders, load_presets
+
+    presets = load_presets(registry)
+    check_choice("encoder preset", encoder, presets.encoders)
+    if decoder not in presets.decoders and decoder not in list_decoders():
+        check_choice("decoder (preset or plugin)", decoder, {*presets.decoders, *list_decoders()})
+
+
+def check_device(name: str) -> str:
+    """A torch device string that this machine can use (``cpu``, ``cuda``, ``cuda:1``, ``mps``)."""
+    import torch
+
+    try:
+        device = torch.device(name)
+    except (RuntimeError, ValueError):
+        raise PredzooError(
+            f"unknown device '{name}' (use cpu, cuda, cuda:N or mps){did_you_mean(name, ['cpu', 'cuda', 'mps'])}"
+        ) from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise PredzooError(f"device '{name}': CUDA is not available to this torch ({torch.__version__})")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise PredzooError(f"device '{name}': only {torch.cuda.device_count()} CUDA device(s) here")
+    elif device.type == "mps" and not torch.backends.mps.is_available():
+        raise PredzooError(f"device '{name}': MPS is not available on this machine")
+    elif device.type not in ("cpu", "cuda", "mps"):
+        raise PredzooError(f"device '{name}': predzoo runs on cpu, cuda or mps, not {device.type}")
+    return name
+
+
+def check_positive(flag: str, value: int | None) -> None:
+    if value is not None and value < 1:
+        raise PredzooError(f"{flag} must be at least 1, got {value}")
+
+
+def check_training_args(args: argparse.Namespace) -> None:
+    """The names and counts of ``run``, ``train`` and ``leaderboard``, before anything is written."""
+    check_budget(args.budget)
+    check_device(args.device)
+    if getattr(args, "dataroot", None) is None and hasattr(args, "preset"):
+        check_sumo_preset(args.preset)
+    for flag in ("seeds", "jobs", "pretrain_epochs", "finetune_epochs", "batch_size", "num_samples"):
+        check_positive(f"--{flag.replace('_', '-')}", getattr(args, flag, None))
+    optimizer = getattr(args, "optimizer", None)
+    if optimizer is not None:
+        from predzoo.training.config import OPTIMIZERS
+
+        check_choice("optimizer", optimizer, OPTIMIZERS)
