@@ -42,7 +42,8 @@ from predzoo.leaderboard.plan import (
     with_plugin_decoders,
 )
 from predzoo.leaderboard.view import LeaderboardView
-from predzoo.registry import LeaderboardRow, load_presets
+from predzoo.leaderboard_rows import LeaderboardRow
+from predzoo.registry import load_presets
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = {
