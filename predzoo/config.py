@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 #: bump when the meaning of a cached field changes, so old caches rebuild.
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: ground-truth traversals walk the densified path, one out-edge per node
 
 
 @dataclass(frozen=True)
@@ -35,10 +35,17 @@ class SceneConfig:
     proximal_yaw: float = math.pi / 4
     #: agent-node attention is restricted to agents whose current position is this close to a node's poses.
     agent_node_dist: float = 10.0
-    #: ground-truth traversal: a future pose is assigned to the nearest node pose whose yaw agrees
-    #: within this threshold and lies within ``traversal_max_dist`` metres.
+    #: ground-truth traversal: a point of the path is matched to the nearest centerline piece whose yaw
+    #: agrees within this threshold and that lies within ``traversal_max_dist`` metres.
     traversal_yaw: float = math.pi / 4
     traversal_max_dist: float = 5.0
+    #: the walk follows the future interpolated this many points per 2 Hz step, from the current pose
+    #: (the reference's tenfold), and keeps its node until the path is this far from all of it (1.5 m).
+    traversal_densify: int = 10
+    traversal_leave_dist: float = 1.5
+    #: distance to a node: ``"segment"`` (to its centerline, between poses) or ``"pose"`` (to its nearest
+    #: pose, the reference's ``assign_pose_to_node``).
+    traversal_distance: str = "segment"
     #: candidate start nodes: nodes with a pose this close to the target, heading within ``start_yaw``.
     start_dist: float = 3.0
     start_yaw: float = math.pi / 4

@@ -12,7 +12,7 @@ from nuscenes.prediction import PredictHelper
 
 from predzoo.config import SceneConfig
 from predzoo.data import fixture as fx
-from predzoo.data.nuscenes_adapter import NuScenesAdapter, SkipSample
+from predzoo.data.nuscenes_adapter import NuScenesAdapter, SkipSample, _ground_truth_traversal
 from predzoo.errors import DatarootError
 from predzoo.schema import END
 
@@ -112,35 +112,165 @@ def test_history_and_motion_states_match_the_devkit(adapter):
         np.testing.assert_allclose(sample.target_hist[step, 2:5], want, atol=1e-4)
 
 
-def test_ground_truth_traversal_of_the_left_turner_runs_through_the_left_connector(adapter):
-    sample, _ = adapter.build(token("left_turner", fx.LEFT_TURN_FRAME))
+def lane_route(adapter, sample) -> list[tuple[str, int]]:
+    """(lane key, whole-map node) of every ground-truth node: a node's middle pose lies on one lane only."""
     graph = adapter.lane_graph(fx.MAP_NAME)
-    # map the sample's nodes back to lanes by position: a node's middle pose lies on one lane only
-    lanes_seen = []
+    keys = {v: k for k, v in TOKENS.lanes.items()}
     offsets = sample.node_offsets()
     origin, yaw = sample.origin[:2], sample.origin[2]
     c, s = math.cos(math.pi / 2 - yaw), math.sin(math.pi / 2 - yaw)
+    out = []
     for n in sample.gt_node_seq:
         local = sample.node_poses[offsets[n] + sample.node_lengths[n] // 2, :2].astype(np.float64)
         glob = np.array([[c, s], [-s, c]]) @ local + origin
-        d = np.linalg.norm(graph.poses[:, :2] - glob, axis=1)
-        node = np.searchsorted(graph.offsets, int(np.argmin(d)), side="right") - 1
-        lanes_seen.append(graph.lane_tokens[graph.lane_of_node[node]])
-    keys = {v: k for k, v in TOKENS.lanes.items()}
-    route = [keys[t] for t in dict.fromkeys(lanes_seen)]
+        pose = int(np.argmin(np.linalg.norm(graph.poses[:, :2] - glob, axis=1)))
+        node = int(np.searchsorted(graph.offsets, pose, side="right") - 1)
+        out.append((keys[graph.lane_tokens[graph.lane_of_node[node]]], node))
+    return out
+
+
+def test_ground_truth_traversal_of_the_left_turner_runs_through_the_left_connector(adapter):
+    # at LEFT_TURN_FRAME the 6 s future ends 1.06 m into exit_left: within the 1.5 m the walk keeps its
+    # node (the reference's hysteresis), so that future ends on the connector; one frame later it does not
+    sample, _ = adapter.build(token("left_turner", fx.LEFT_TURN_FRAME))
+    assert [key for key, _ in lane_route(adapter, sample)][-1] == "conn_left"
+    sample, _ = adapter.build(token("left_turner", fx.LEFT_TURN_FRAME + 1))
+    route = list(dict.fromkeys(key for key, _ in lane_route(adapter, sample)))
     assert route == ["approach_left", "conn_left", "exit_left"]
     # visited edges follow the sequence and the path ends in the end state
     assert sample.gt_edges[-1].tolist() == [sample.gt_node_seq[-1], END]
     succ = {tuple(e) for e in sample.succ_edges.tolist()}
-    for u, v in zip(sample.gt_node_seq[:-1], sample.gt_node_seq[1:], strict=True):
+    for u, v in itertools.pairwise(sample.gt_node_seq.tolist()):
         assert (u, v) in succ
         assert [u, v] in sample.gt_edges.tolist()
 
 
-def test_lane_changer_traversal_uses_a_proximal_edge(adapter):
+def crossing_frames() -> list[tuple[str, int, str]]:
+    """(agent, frame, turn) for every vehicle frame whose first 0.5 s crosses from approach into junction."""
+    turns = {
+        "straight": "straight",
+        "right_turner": "right",
+        "left_turner": "left",
+        "lane_changer": "straight",
+    }
+    out = []
+    for agent, turn in turns.items():
+        for frame in range(fx.NUM_SAMPLES - 12):
+            y = fx._poses(fx._MOTIONS[agent], np.array([frame, frame + 1]) / 2.0)[:, 1]
+            if y[0] < fx.Y_JUNCTION <= y[1]:
+                out.append((agent, frame, turn))
+    return out
+
+
+@pytest.mark.parametrize(("agent", "frame", "turn"), crossing_frames())
+def test_a_target_crossing_into_the_junction_within_0_5_s_keeps_its_start_node(adapter, agent, frame, turn):
+    # the old 2 Hz matching started these at the connector: the first routing decision had no loss
+    sample, _ = adapter.build(token(agent, frame))
+    route = lane_route(adapter, sample)
+    lanes = list(dict.fromkeys(key for key, _ in route))
+    approach = "approach_right" if turn == "right" else "approach_left"
+    assert lanes == [approach, f"conn_{turn}", f"exit_{turn}"]
+    assert sample.gt_node_seq[0] in sample.start_nodes
+    first_edge = sample.gt_edges[0].tolist()
+    assert first_edge == sample.gt_node_seq[:2].tolist(), "the approach → connector decision is supervised"
+
+
+def test_a_lane_change_takes_one_proximal_edge_then_follows_the_new_lane(adapter, graph):
     sample, _ = adapter.build(token("lane_changer", fx.LANE_CHANGE_FRAME))
+    route = lane_route(adapter, sample)
+    right, left = nodes_of(graph, "approach_right").tolist(), nodes_of(graph, "approach_left").tolist()
+    # A → A2 (the left lane's node beside A), then A2 → B2 (the next node of the left lane)
+    change = next(i for i, (key, _) in enumerate(route) if key == "approach_left")
+    a, a2, b2 = route[change - 1][1], route[change][1], route[change + 1][1]
+    assert a in right and a2 == left[right.index(a)] and b2 == left[left.index(a2) + 1]
+    gt = [tuple(e) for e in sample.gt_edges.tolist()]
+    seq = sample.gt_node_seq.tolist()
+    assert gt == [*itertools.pairwise(seq), (seq[-1], END)]
     prox = {tuple(e) for e in sample.prox_edges.tolist()}
-    assert any(tuple(e) in prox for e in sample.gt_edges.tolist()), "no proximal edge visited"
+    assert [e for e in gt if e in prox] == [(seq[change - 1], seq[change])], "only A → A2 is proximal"
+    assert (seq[change - 1], seq[change + 1]) not in gt, "A → B2 was never driven"
+
+
+def assert_one_out_edge_per_node(sample) -> None:
+    seq, gt = sample.gt_node_seq, sample.gt_edges
+    if seq.size == 0:
+        assert gt.size == 0
+        return
+    assert np.unique(seq).size == seq.size, "a node visited twice"
+    assert np.unique(gt[:, 0]).size == gt.shape[0], f"a node with two ground-truth out-edges: {gt.tolist()}"
+    assert set(gt[:, 0].tolist()) <= set(seq.tolist())
+    assert gt[-1].tolist() == [seq[-1], END] and (gt[:-1, 1] >= 0).all()
+    edges = {tuple(e) for e in np.concatenate([sample.succ_edges, sample.prox_edges]).tolist()}
+    pairs = set(itertools.pairwise(seq.tolist()))
+    assert {tuple(e) for e in gt[:-1].tolist()} == pairs & edges
+
+
+def test_every_fixture_sample_has_one_ground_truth_out_edge_per_node(adapter):
+    built = 0
+    for split in ("mini_train", "mini_val"):
+        for tok in adapter.split_tokens(split):
+            try:
+                sample, _ = adapter.build(tok)
+            except SkipSample:
+                continue
+            assert_one_out_edge_per_node(sample)
+            built += 1
+    assert built > 100
+
+
+@pytest.fixture(scope="module")
+def sumo_tiny(tmp_path_factory):
+    pytest.importorskip("sumolib")
+    pytest.importorskip("sumo")
+    from predzoo.data.sumo_town import synthesize
+
+    return synthesize(tmp_path_factory.mktemp("sumo-tiny") / "tiny", "tiny", seed=0)
+
+
+def test_every_sumo_town_tiny_sample_has_one_ground_truth_out_edge_per_node(sumo_tiny):
+    adapter = NuScenesAdapter(sumo_tiny, "v1.0-trainval")
+    built = starts = 0
+    for split in ("train", "train_val", "val"):
+        for tok in adapter.split_tokens(split):
+            try:
+                sample, _ = adapter.build(tok)
+            except SkipSample:
+                continue
+            assert_one_out_edge_per_node(sample)
+            built += 1
+            starts += sample.gt_node_seq.size > 0 and sample.gt_node_seq[0] in sample.start_nodes
+    assert built > 50 and starts / built > 0.95
+
+
+def line_node(x: float, y0: float, y1: float) -> np.ndarray:
+    """Poses (x, y, yaw) every metre from y0 to y1 heading +y."""
+    ys = np.arange(y0, y1 + 1e-9, 1.0)
+    return np.stack([np.full_like(ys, x), ys, np.full_like(ys, math.pi / 2)], axis=1)
+
+
+def test_a_lane_change_undone_erases_the_loop():
+    # A (x = 0) and A2 (x = 3.5) side by side, B after A; the path swerves into A2 and back, then on to B
+    poses = np.concatenate([line_node(0.0, -5, 20), line_node(3.5, -5, 20), line_node(0.0, 21, 40)])
+    node_of_pose = np.repeat([0, 1, 2], [26, 26, 20])
+    succ, prox = np.array([[0, 2]]), np.array([[0, 1], [1, 0]])
+    ys = np.arange(1, 13) * 3.0
+    xs = np.interp(ys, [0, 3, 12, 15, 24, 40], [0, 0, 3.5, 3.5, 0, 0])
+    seq, gt = _ground_truth_traversal(np.stack([xs, ys], 1), poses, node_of_pose, succ, prox, SceneConfig())
+    assert seq.tolist() == [0, 2] and gt.tolist() == [[0, 2], [2, END]]
+    # the pose-distance option (the reference's) agrees here
+    cfg = SceneConfig(traversal_distance="pose")
+    assert _ground_truth_traversal(np.stack([xs, ys], 1), poses, node_of_pose, succ, prox, cfg)[
+        0
+    ].tolist() == [0, 2]
+
+
+def test_a_jump_without_an_edge_is_followed_but_not_supervised():
+    poses = np.concatenate([line_node(0.0, -5, 10), line_node(0.0, 14, 40)])
+    node_of_pose = np.repeat([0, 1], [16, 27])
+    future = np.stack([np.zeros(12), np.arange(1, 13) * 3.0], 1)
+    no_edges = np.zeros((0, 2), np.int64)
+    seq, gt = _ground_truth_traversal(future, poses, node_of_pose, no_edges, no_edges, SceneConfig())
+    assert seq.tolist() == [0, 1] and gt.tolist() == [[1, END]]
 
 
 def test_start_nodes_are_under_the_target(adapter):

@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import gc
 import io
+import itertools
 import json
 import math
 from collections import Counter
@@ -249,6 +250,55 @@ def _start_nodes(node_poses: np.ndarray, node_of_pose: np.ndarray, cfg: SceneCon
     return hit.astype(np.int64)
 
 
+def _densify(future: np.ndarray, factor: int) -> tuple[np.ndarray, np.ndarray]:
+    """The path from the current pose (0, 0) through the 2 Hz future, ``factor`` points per step.
+
+    Linear interpolation, as the reference does (tenfold), so that the walk sees the target leave its
+    start node within the first 0.5 s and never jumps over a short connector. Returns the points
+    ``(1 + factor · T, 2)`` and their headings: a point takes the direction of its 2 Hz step; a step of
+    at most 0.2 m (standing) keeps the last direction moved in, and before any move the target's own
+    heading (π/2 in the agent frame).
+    """
+    path = np.concatenate([[[0.0, 0.0]], future])
+    steps = np.diff(path, axis=0)
+    moving = np.linalg.norm(steps, axis=1) > 0.2
+    heading = np.arctan2(steps[:, 1], steps[:, 0])
+    last = np.maximum.accumulate(np.where(moving, np.arange(len(steps)), -1))
+    heading = np.where(last >= 0, heading[np.maximum(last, 0)], math.pi / 2)
+    given = np.arange(len(path), dtype=np.float64)
+    query = np.linspace(0.0, len(steps), len(steps) * factor + 1)
+    dense = np.stack([np.interp(query, given, path[:, 0]), np.interp(query, given, path[:, 1])], axis=1)
+    dense_heading = np.concatenate([[math.pi / 2], np.repeat(heading, factor)])
+    return dense, dense_heading
+
+
+def _centerline_distances(
+    points: np.ndarray, node_poses: np.ndarray, node_of_pose: np.ndarray, cfg: SceneConfig
+) -> np.ndarray:
+    """``(Q, P)`` distance of each point to the centerline piece starting at each node pose.
+
+    ``segment``: the piece from a pose to the next pose of the same node (the node's last pose, and a
+    pose whose next one is more than two spacings away, a cropped gap, stand alone), so a target on a lane
+    is at distance 0 and a target just before a connector's first pose is not tied with the lane it
+    drives on. ``pose``: the distance to the pose itself (today's rule before this change and the
+    reference's, ``assign_pose_to_node``).
+    """
+    a = node_poses[:, :2]
+    b = a.copy()
+    if cfg.traversal_distance == "segment" and len(a) > 1:
+        nxt = np.concatenate([a[1:], a[-1:]])
+        same = np.concatenate([node_of_pose[1:] == node_of_pose[:-1], [False]])
+        same &= np.linalg.norm(nxt - a, axis=1) <= 2.0 * cfg.pose_spacing
+        b[same] = nxt[same]
+    elif cfg.traversal_distance not in ("segment", "pose"):
+        raise ValueError(f"traversal_distance must be 'segment' or 'pose', not {cfg.traversal_distance!r}")
+    ab = b - a
+    length2 = np.maximum((ab * ab).sum(axis=1), 1e-12)
+    rel = points[:, None, :] - a[None, :, :]
+    t = np.clip((rel * ab[None]).sum(axis=-1) / length2, 0.0, 1.0)
+    return np.linalg.norm(rel - t[..., None] * ab[None], axis=-1)
+
+
 def _ground_truth_traversal(
     future: np.ndarray,
     node_poses: np.ndarray,
@@ -257,29 +307,57 @@ def _ground_truth_traversal(
     prox: np.ndarray,
     cfg: SceneConfig,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Assign each future pose to the nearest node pose heading its way; the visited nodes and edges."""
-    steps = np.diff(np.concatenate([[[0.0, 0.0]], future]), axis=0)
-    moving = np.linalg.norm(steps, axis=1) > 0.2
-    heading = np.arctan2(steps[:, 1], steps[:, 0])
-    # a standing target keeps the last heading it moved with (π/2, its own heading, before any move)
-    last = np.maximum.accumulate(np.where(moving, np.arange(len(steps)), -1))
-    heading = np.where(last >= 0, heading[np.maximum(last, 0)], math.pi / 2)
+    """The nodes the target drives through, in order, and the edges it takes (paper §4.3, eq. 3).
 
-    d = np.linalg.norm(future[:, None, :] - node_poses[None, :, :2], axis=-1)
+    The walk starts at the current pose (t = 0) and follows the future densified
+    ``traversal_densify``-fold (:func:`_densify`). A point is matched to the nearest centerline piece
+    whose yaw agrees with the point's heading within ``traversal_yaw`` and that lies within
+    ``traversal_max_dist``; the first matched point gives the first node. The walk keeps its current
+    node until the path is ``traversal_leave_dist`` or more from every piece of it (the reference's
+    1.5 m), then moves to the matched node. Only transitions actually made are recorded: the paper's
+    "an edge (u, v) is visited if both u and v are visited", read as DESIGN.md and the reference read it,
+    consecutive nodes only. A transition back to a node already on the path erases the loop (the lane
+    change undone, or a flicker between overlapping nodes), so the result is a simple path and every
+    visited node has exactly one ground-truth out-edge: the edge to the next node where the graph has
+    it (a jump over a missing edge leaves the node without one), the end edge for the last node.
+
+    The reference (``get_visited_edges``) differs in ways not kept as options: it keeps revisits (so a
+    node can get two visited out-edges), matches within π/3 and 5 m and else to the nearest node
+    whatever its heading, and stops at the first point outside the map extent (here no node lies beyond
+    it, so the walk just stays on its node). Its pose distance is ``traversal_distance = "pose"``.
+
+    :returns: ``gt_node_seq`` (G,) and ``gt_edges`` (G' , 2) with ``END`` as the terminal edge's target;
+        both empty when no point matches any node.
+    """
+    empty = np.zeros(0, np.int64), np.zeros((0, 2), np.int64)
+    if node_poses.shape[0] == 0:
+        return empty
+    points, heading = _densify(future, max(1, int(cfg.traversal_densify)))
+    dist = _centerline_distances(points, node_poses, node_of_pose, cfg)
+    offsets = np.flatnonzero(np.concatenate([[True], node_of_pose[1:] != node_of_pose[:-1]]))
+    node_dist = np.minimum.reduceat(dist, offsets, axis=1)  # (Q, N): nodes' poses are contiguous
     ok = np.abs(wrap_angle(heading[:, None] - node_poses[None, :, 2])) < cfg.traversal_yaw
-    d = np.where(ok & (d <= cfg.traversal_max_dist), d, np.inf)
-    best = np.argmin(d, axis=1)
-    found = np.isfinite(d[np.arange(len(best)), best])
-    visited = node_of_pose[best[found]]
-    if visited.size == 0:
-        return np.zeros(0, np.int64), np.zeros((0, 2), np.int64)
-    _, first = np.unique(visited, return_index=True)
-    seq = visited[np.sort(first)].astype(np.int64)
-    order = np.full(node_of_pose.max() + 1, -1)
-    order[seq] = np.arange(seq.size)
-    edges = np.concatenate([succ, prox]) if (succ.size or prox.size) else np.zeros((0, 2), np.int64)
-    if edges.size:
-        ou, ov = order[edges[:, 0]], order[edges[:, 1]]
-        edges = edges[(ou >= 0) & (ov >= 0) & (ou < ov)]
-    gt = np.concatenate([edges, [[seq[-1], END]]]).astype(np.int64)
-    return seq, gt
+    matched = np.where(ok & (dist <= cfg.traversal_max_dist), dist, np.inf)
+    best = np.argmin(matched, axis=1)
+    found = np.isfinite(matched[np.arange(len(best)), best])
+    assigned = np.where(found, node_of_pose[best], -1)
+    if not found.any():
+        return empty
+
+    first = int(np.argmax(found))
+    seq = [int(assigned[first])]
+    leave = node_dist >= cfg.traversal_leave_dist
+    for q in range(first + 1, len(points)):
+        node, cur = int(assigned[q]), seq[-1]
+        if node < 0 or node == cur or not leave[q, cur]:
+            continue
+        if node in seq:
+            del seq[seq.index(node) + 1 :]  # loop erasure
+        else:
+            seq.append(node)
+
+    seq_arr = np.asarray(seq, np.int64)
+    graph = {(int(u), int(v)) for u, v in np.concatenate([succ, prox]).reshape(-1, 2).tolist()}
+    edges = [(u, v) for u, v in itertools.pairwise(seq) if (u, v) in graph]
+    edges.append((seq[-1], END))
+    return seq_arr, np.asarray(edges, np.int64).reshape(-1, 2)
