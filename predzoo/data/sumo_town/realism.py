@@ -8,6 +8,8 @@
   within ``LANE_CHANGE_MAX_DEG`` of the start but the path ends ``LANE_CHANGE_M`` or more to the side;
   stopping when a moving target comes to a standstill, starting when a standing one drives off;
   straight otherwise.
+- Ground-truth traversals, built by predzoo's adapter: the share found, the share that start at a start
+  node (where sampled traversals begin) and the share with one ground-truth out-edge per visited node.
 - Pedestrians, and the sample count of every prediction split.
 """
 
@@ -124,14 +126,19 @@ def realism_report(dataroot: str | Path, version: str = "v1.0-trainval", max_sam
     from predzoo.data.nuscenes_adapter import NuScenesAdapter, SkipSample
 
     adapter = NuScenesAdapter(dataroot, version)
-    built = found = 0
+    built = found = at_start = one_out = 0
     for token in every[::stride]:
         try:
             sample, _ = adapter.build(token)
         except SkipSample:
             continue
         built += 1
-        found += sample.gt_node_seq.size > 0
+        seq, gt = sample.gt_node_seq, sample.gt_edges
+        found += seq.size > 0
+        # sampled traversals begin at a start node: a ground truth that does not supervises a choice
+        # that sampling never makes
+        at_start += seq.size > 0 and bool(np.isin(seq[0], sample.start_nodes))
+        one_out += np.unique(gt[:, 0]).size == gt.shape[0] if gt.size else True
 
     ped_ann = sum(v for k, v in categories.items() if k.startswith("human.pedestrian"))
     report = {
@@ -151,6 +158,8 @@ def realism_report(dataroot: str | Path, version: str = "v1.0-trainval", max_sam
                              "starting": detail["starting"]},
         "traversal_found": found / built if built else float("nan"),
         "traversal_samples": built,
+        "traversal_starts_at_start_node": at_start / found if found else float("nan"),
+        "traversal_one_out_edge_per_node": one_out / built if built else float("nan"),
         "pedestrian_annotations": ped_ann,
         "pedestrian_instances": len(ped_instances),
         "samples_with_pedestrians": len(samples_with_ped) / len(nusc.sample) if nusc.sample else 0.0,
@@ -159,6 +168,7 @@ def realism_report(dataroot: str | Path, version: str = "v1.0-trainval", max_sam
         "vehicles_on_drivable>=0.99": report["vehicles_on_drivable"] >= THRESHOLDS["vehicles_on_drivable"],
         "every_manoeuvre_present": all(mix[m] > 0 for m in MANOEUVRES),
         "traversal_found>=0.95": report["traversal_found"] >= THRESHOLDS["traversal_found"],
+        "traversal_one_out_edge_per_node": report["traversal_one_out_edge_per_node"] == 1.0,
         "pedestrians_present": ped_ann > 0,
         "splits_non_empty": all(len(t) > 0 for t in split_tokens.values()),
     }
@@ -181,7 +191,9 @@ def format_report(report: dict) -> str:
         f"manoeuvres over the 6 s future (n={report['manoeuvres_counted']}): "
         + ", ".join(f"{m} {v:.1%}" for m, v in report["manoeuvres"].items())
         + f" [stopping {report['manoeuvre_counts']['stopping']}, starting {report['manoeuvre_counts']['starting']}]",
-        f"ground-truth traversal found for {report['traversal_found']:.2%} of {report['traversal_samples']} targets",
+        f"ground-truth traversal found for {report['traversal_found']:.2%} of {report['traversal_samples']} targets, "
+        f"starting at a start node in {report['traversal_starts_at_start_node']:.2%}, "
+        f"one out-edge per node in {report['traversal_one_out_edge_per_node']:.2%}",
         f"pedestrians: {report['pedestrian_annotations']} annotations, {report['pedestrian_instances']} tracks, "
         f"in {report['samples_with_pedestrians']:.1%} of samples",
         "checks: " + ", ".join(f"{k} {'ok' if v else 'FAILED'}" for k, v in report["checks"].items()),
