@@ -24,9 +24,11 @@ from predzoo.evaluation.metrics import (
     format_table,
     mode_kinematics,
     nearest_lanes,
-    offroad_modes,
+    offroad_polygon_modes,
+    rank_modes,
     summarize,
 )
+from predzoo.evaluation.submission import devkit_probabilities
 from predzoo.model.types import Prediction
 
 F = 12
@@ -153,9 +155,9 @@ def test_offroad_on_a_hand_made_polygon():
     boundary = inside.copy()
     boundary[-1] = [10.0, 9.8]  # on the edge: not contained, so off-road
     traj = np.stack([inside, outside, boundary])
-    np.testing.assert_array_equal(offroad_modes(traj, area), [False, True, True])
+    np.testing.assert_array_equal(offroad_polygon_modes(traj, area), [False, True, True])
     # with sub-points along each step, the jump over the hole is caught
-    np.testing.assert_array_equal(offroad_modes(traj[:1], area, substeps=4), [True])
+    np.testing.assert_array_equal(offroad_polygon_modes(traj[:1], area, substeps=4), [True])
 
 
 @pytest.fixture(scope="module")
@@ -181,7 +183,7 @@ def test_offroad_on_the_fixture_lane_vs_30_m_aside(val_samples, maps):
     assert acc.per_sample()["OffRoadRate"] == pytest.approx(np.full(len(chosen), 0.25))
     # the walkway beside the road is not drivable
     walkway = np.array([[[594.5, 540.0], [594.5, 541.0]], [[X_RIGHT, 540.0], [X_RIGHT, 541.0]]])
-    np.testing.assert_array_equal(offroad_modes(walkway, maps.drivable_area(MAP_NAME)), [True, False])
+    np.testing.assert_array_equal(offroad_polygon_modes(walkway, maps.drivable_area(MAP_NAME)), [True, False])
 
 
 # ----------------------------------------------------------------------------------- distinct lanes
@@ -278,18 +280,45 @@ def test_agrees_with_the_devkit(val_samples, k, tie_levels):
     ]
     traj, probs = prediction.traj.double().numpy(), prediction.probs.double().numpy()
     gt = batch.target_future.double().numpy()
-    rows = {m.name: [] for m in metrics}
-    for i, token in enumerate(batch.tokens):
-        instance, sample = token.split("_")
-        dp = DevkitPrediction(instance, sample, traj[i], probs[i])
-        for m in metrics:
-            rows[m.name].append(m(gt[i], dp)[0])
-    devkit = {m.name: RowMean()(np.stack(rows[m.name])) for m in metrics}
+
+    def devkit_scores(p: np.ndarray) -> dict[str, np.ndarray]:
+        rows = {m.name: [] for m in metrics}
+        for i, token in enumerate(batch.tokens):
+            instance, sample = token.split("_")
+            dp = DevkitPrediction(instance, sample, traj[i], p[i])
+            for m in metrics:
+                rows[m.name].append(m(gt[i], dp)[0])
+        return {m.name: RowMean()(np.stack(rows[m.name])) for m in metrics}
+
+    devkit = devkit_scores(devkit_probabilities(probs))  # what the submission writes
     for j, kk in enumerate(ks):
         assert ours[f"minADE_{kk}"] == pytest.approx(devkit["MinADEK"][j], abs=1e-6)
         assert ours[f"minFDE_{kk}"] == pytest.approx(devkit["MinFDEK"][j], abs=1e-6)
         assert ours[f"MissRate_2_{kk}"] == pytest.approx(devkit["MissRateTopK_2.0"][j], abs=1e-6)
     assert 0.0 < ours["MissRate_2_1"] < 1.0  # the case is not degenerate
+    if tie_levels:  # the raw tied probabilities: the devkit's flipped argsort reorders the ties
+        raw = devkit_scores(probs)
+        assert abs(ours["minADE_1"] - raw["MinADEK"][0]) > 1e-3
+
+
+def test_tied_modes_keep_the_given_order():
+    gt = straight(8.0)[None]
+    modes = np.stack([gt[0] + [0.0, 1.0], gt[0] + [3.0, 0.0], gt[0] + [0.5, 0.0]])[None]
+    out = displacement_metrics(modes, np.array([[0.4, 0.4, 0.2]]), gt)
+    assert out["minADE_1"][0] == pytest.approx(1.0)  # the first of the tied pair is the top mode
+    np.testing.assert_array_equal(rank_modes(np.array([[0.2, 0.4, 0.4, 0.0, 0.0]])), [[1, 2, 0, 3, 4]])
+
+
+def test_written_probabilities_are_strictly_decreasing_and_nearly_unchanged():
+    p = np.array([[0.3, 0.3, 0.3, 0.1, 0.0, 0.0], [0.5, 0.25, 0.25, 0.0, 0.0, 0.0]])
+    q = devkit_probabilities(p)
+    assert np.all(np.diff(q, axis=1) < 0) and np.all(q >= p)
+    np.testing.assert_allclose(q, p, rtol=0, atol=1e-15)
+    assert q[0, 3] == 0.1 and q[1, 0] == 0.5 and q[0, 5] == 0.0  # untied values are kept exactly
+    for row in q:  # the devkit's ranking of the written values is the given order
+        np.testing.assert_array_equal(np.flip(np.argsort(row)), np.arange(6))
+    with pytest.raises(ValueError, match="ranked"):
+        devkit_probabilities(np.array([[0.1, 0.9]]))
 
 
 # ----------------------------------------------------------------------------------- tables

@@ -6,8 +6,9 @@ The agent frame is the devkit's ``in_agent_frame``: ``local = R(π/2 − yaw) ·
 angle, ``−(π/2 − yaw)``, so results agree with the devkit to rounding).
 
 :class:`EvalMaps` loads what a map contributes to scoring once per map and keeps it: the union of its
-drivable-area polygons, prepared for vectorised ``shapely.contains_xy``, and its :class:`MapLaneGraph`
-with a KD-tree over the lane poses.
+drivable-area polygons, prepared for vectorised ``shapely.contains_xy``; the devkit's drivable-area mask
+(:class:`~predzoo.evaluation.raster.DrivableRaster`, only its drivable window, bit-packed); and its
+:class:`MapLaneGraph` with a KD-tree over the lane poses.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from scipy.spatial import cKDTree
 from predzoo.config import SceneConfig
 from predzoo.data.lane_graph import MapLaneGraph
 from predzoo.errors import DatarootError
+from predzoo.evaluation.raster import MAP_DIMS, DrivableRaster
 from predzoo.geometry import polygon_union
 
 
@@ -62,14 +64,18 @@ def drivable_union(polygons: list[shapely.Geometry]) -> shapely.Geometry:
     return polygon_union(polygons)
 
 
-def drivable_area_of(nusc_map: object) -> shapely.Geometry:
-    """The drivable area of a devkit ``NuScenesMap``: every polygon of every ``drivable_area`` record."""
-    polygons = [
+def drivable_polygons_of(nusc_map: object) -> list[shapely.Geometry]:
+    """Every polygon of every ``drivable_area`` record of a devkit ``NuScenesMap``, in record order."""
+    return [
         nusc_map.extract_polygon(token)  # type: ignore[attr-defined]
         for record in nusc_map.drivable_area  # type: ignore[attr-defined]
         for token in record["polygon_tokens"]
     ]
-    return drivable_union(polygons)
+
+
+def drivable_area_of(nusc_map: object) -> shapely.Geometry:
+    """The drivable area of a devkit ``NuScenesMap``: every polygon of every ``drivable_area`` record."""
+    return drivable_union(drivable_polygons_of(nusc_map))
 
 
 class EvalMaps:
@@ -95,6 +101,7 @@ class EvalMaps:
         self._lane_graph_fn = lane_graph
         self._nusc_maps: dict[str, object] = {}
         self._drivable: dict[str, shapely.Geometry] = {}
+        self._rasters: dict[str, DrivableRaster] = {}
         self._graphs: dict[str, MapLaneGraph] = {}
         self._trees: dict[str, cKDTree] = {}
         self._lane_of_pose: dict[str, np.ndarray] = {}
@@ -135,6 +142,21 @@ class EvalMaps:
         if map_name not in self._drivable:
             self._drivable[map_name] = drivable_area_of(self._nusc_map(map_name))
         return self._drivable[map_name]
+
+    def drivable_raster(self, map_name: str) -> DrivableRaster:
+        """The devkit's drivable-area mask of ``map_name`` (10 px/m over the map's fixed canvas).
+
+        From the map's own polygons when a dataroot is given (the devkit's record order, so even
+        overlapping holes come out as in the devkit); from the given geometry otherwise. A map name the
+        devkit does not know gets an unbounded canvas.
+        """
+        if map_name not in self._rasters:
+            if self.dataroot is not None:
+                polygons = drivable_polygons_of(self._nusc_map(map_name))
+            else:
+                polygons = [self.drivable_area(map_name)]
+            self._rasters[map_name] = DrivableRaster.build(polygons, MAP_DIMS.get(map_name))
+        return self._rasters[map_name]
 
     def lane_graph(self, map_name: str) -> MapLaneGraph:
         """The lane graph of ``map_name`` (global lane poses, ``lane_of_node``, ``lane_tokens``)."""

@@ -5,10 +5,14 @@ CPU): no Python loop over samples, modes or points. Definitions (B samples, K mo
 
 **Displacement** — identical to ``nuscenes.eval.prediction.metrics`` (tested against it to 1e-6):
 
-- Modes are ranked by probability exactly as the devkit ranks them,
-  ``np.flip(np.argsort(probs), -1)``. Ties are broken however numpy's default argsort breaks them;
-  that kernel is not stable on AVX-512 machines, so equal probabilities (common with K-means cluster
-  sizes) may rank differently on another machine — for the devkit too.
+- Modes are ranked by probability, most likely first, and equal probabilities keep the order in which
+  the prediction lists them (a stable sort). predzoo's decoders already list their modes in a total
+  order (:mod:`predzoo.model.decoding`: cluster size, then spread, then index), so the ranking is the
+  decoder's. The devkit ranks with ``np.flip(np.argsort(probs))``, which reverses ties even where
+  numpy's argsort is stable and leaves them to the machine's sorting kernel where it is not (AVX-512);
+  so the submission writes strictly decreasing probabilities
+  (:func:`~predzoo.evaluation.submission.devkit_probabilities`, a few ULPs at most) and the devkit
+  sees this same order.
 - ``minADE_k``: the smallest mean pointwise L2 distance to the ground truth among the top-k modes;
   ``minFDE_k``: the same for the final point.
 - ``MissRate_2_k``: 1 when *every* one of the top-k modes has a largest pointwise distance ``>= 2 m``
@@ -17,19 +21,20 @@ CPU): no Python loop over samples, modes or points. Definitions (B samples, K mo
   ``minADE_10`` of a 5-mode prediction is its ``minADE_5``.
 - Each is averaged over samples (the devkit's ``RowMean``).
 
-**OffRoadRate** — the fraction of the top-10 modes (all modes if fewer) with any predicted point off
-the drivable area, averaged over samples. Points go to the global frame with ``origin`` and are tested
-with ``shapely.contains_xy`` against the prepared union of the map's ``drivable_area`` polygons. How
-this differs from the devkit's ``OffRoadRate`` (which rasterises every full map at 10 px/m, ~3 GB):
+**OffRoadRate** — as the devkit's ``OffRoadRate`` computes it (tested against that class to 1e-6): the
+fraction of a sample's modes (all of them, up to the 25 a submission holds) that are not entirely on the
+drivable area, averaged over samples. Modes go to the global frame with ``origin`` (float64, the very
+arrays the submission writes); each mode's unique points get FITPACK's smoothing cubic spline
+(``s = 0.1``) evaluated at 200 points (≤ 3 unique points: those points), and a mode is off-road when any
+point lands outside the map's fixed canvas or on a 0 pixel of the drivable-area mask at 10 px/m.
+:mod:`predzoo.evaluation.raster` builds that mask once per map, only over the window that holds the
+drivable area and bit-packed (the devkit rasterises all four full maps, ~3 GB). So a corner cut between
+two on-road points is off-road, and the boundary is quantised to 0.1 m pixels.
 
-- predzoo tests the F predicted points themselves (optionally ``offroad_substeps`` linear
-  sub-points per step); the devkit fits a smoothing cubic spline (``s = 0.1``) through the unique
-  points and tests 200 points along it, so a path that cuts a corner *between* two on-road points is
-  off-road there and on-road here;
-- a point exactly on the polygon boundary is off-road here (``contains`` excludes the boundary, as the
-  devkit's map API ``point.within`` does); the devkit's raster quantises the boundary to 0.1 m pixels
-  and counts a point outside the map's fixed canvas as off-road;
-- the devkit scores all modes of a submission (up to 25); predzoo the top 10.
+``OffRoadRatePolygon`` (optional, ``polygon_offroad=True``) is predzoo's earlier, exact-geometry test: the
+F predicted points themselves (optionally ``offroad_substeps`` linear sub-points per step) against the
+prepared union of the ``drivable_area`` polygons with ``shapely.contains_xy`` (a point on the boundary
+is off-road), over the top-10 modes. It is not the paper's figure.
 
 **Diversity over the top-10 modes** (paper §5, Tables 4–5), averaged over samples. Each mode's
 kinematics come from its F points at 2 Hz (Δt = 0.5 s) with the target's present position (0, 0)
@@ -66,6 +71,7 @@ import shapely
 from scipy.spatial import cKDTree
 
 from predzoo.evaluation.maps import EvalMaps, local_to_global
+from predzoo.evaluation.raster import offroad_modes
 from predzoo.geometry import wrap_angle
 
 if TYPE_CHECKING:
@@ -73,6 +79,8 @@ if TYPE_CHECKING:
     from predzoo.model.types import Prediction
 
 KS: tuple[int, ...] = (1, 5, 10)
+#: the most modes a challenge submission holds (``MAX_NUMBER_OF_MODES``): all that OffRoadRate scores.
+SUBMISSION_MODES = 25
 MISS_THRESHOLD = 2.0
 DIVERSITY_K = 10
 #: column order of tables: displacement, then offroad, then diversity.
@@ -87,6 +95,7 @@ METRIC_ORDER: tuple[str, ...] = (
     "MissRate_2_5",
     "MissRate_2_10",
     "OffRoadRate",
+    "OffRoadRatePolygon",
     "lanes_10",
     "var_yaw_10",
     "var_speed_10",
@@ -112,8 +121,12 @@ def miss_key(k: int, threshold: float = MISS_THRESHOLD) -> str:
 
 
 def rank_modes(probs: np.ndarray) -> np.ndarray:
-    """(B, K) mode indices, most likely first, tie-broken exactly as the devkit's argsort does."""
-    return np.flip(np.argsort(as_numpy(probs), axis=-1), axis=-1)
+    """(B, K) mode indices, most likely first; equal probabilities keep their given order (stable).
+
+    Not the devkit's ``np.flip(np.argsort(probs))``: that reverses (or, on AVX-512, scrambles) ties,
+    so the decoder's tie-break would be lost. The submission makes ties strict instead, so both agree.
+    """
+    return np.argsort(-as_numpy(probs), axis=-1, kind="stable")
 
 
 def top_modes(traj: np.ndarray, probs: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -166,8 +179,11 @@ def densify(traj: np.ndarray, substeps: int) -> np.ndarray:
     return np.concatenate([inner, traj[..., -1:, :]], axis=-2)
 
 
-def offroad_modes(traj_global: np.ndarray, drivable: shapely.Geometry, substeps: int = 1) -> np.ndarray:
-    """(…) bool: True where a trajectory (…, F, 2, global frame) has any point off ``drivable``.
+def offroad_polygon_modes(
+    traj_global: np.ndarray, drivable: shapely.Geometry, substeps: int = 1
+) -> np.ndarray:
+    """(…) bool: True where a trajectory (…, F, 2, global frame) has any point off ``drivable`` — the
+    polygon test of ``OffRoadRatePolygon``, not the devkit's (that is :func:`offroad_modes`).
 
     Boundary points are off-road (``contains`` excludes the boundary). ``drivable`` should be prepared
     (:func:`~predzoo.evaluation.maps.drivable_union` does it), or the test is much slower.
@@ -260,7 +276,8 @@ class MetricAccumulator:
     :param still_step: metres per step below which a step gives no heading (0.2).
     :param lane_yaw: yaw agreement (rad) of a final point with a lane pose (π/4).
     :param lane_max_dist: metres within which a final point may reach a lane pose (5).
-    :param offroad_substeps: test this many points per step along each trajectory (1: the points only).
+    :param polygon_offroad: also report ``OffRoadRatePolygon`` (the exact-polygon test, not the paper's).
+    :param offroad_substeps: for ``OffRoadRatePolygon``, this many points per step (1: the points only).
     """
 
     def __init__(
@@ -273,6 +290,7 @@ class MetricAccumulator:
         still_step: float = 0.2,
         lane_yaw: float = math.pi / 4,
         lane_max_dist: float = 5.0,
+        polygon_offroad: bool = False,
         offroad_substeps: int = 1,
     ) -> None:
         self.maps = maps
@@ -283,6 +301,7 @@ class MetricAccumulator:
         self.still_step = still_step
         self.lane_yaw = lane_yaw
         self.lane_max_dist = lane_max_dist
+        self.polygon_offroad = polygon_offroad
         self.offroad_substeps = offroad_substeps
         self.reset()
 
@@ -297,7 +316,8 @@ class MetricAccumulator:
         keys = [f"minADE_{k}" for k in self.ks] + [f"minFDE_{k}" for k in self.ks]
         keys += [miss_key(k, self.miss_threshold) for k in self.ks]
         if self.maps is not None:
-            keys += ["OffRoadRate", f"lanes_{dk}"]
+            keys += ["OffRoadRate"] + (["OffRoadRatePolygon"] if self.polygon_offroad else [])
+            keys += [f"lanes_{dk}"]
         return [*keys, f"var_yaw_{dk}", f"var_speed_{dk}", f"var_acc_{dk}"]
 
     @property
@@ -326,15 +346,20 @@ class MetricAccumulator:
         if self.maps is not None:
             origin = as_numpy(batch.origin)
             glob = local_to_global(top, origin)  # (B, k, F, 2)
+            scored, _ = top_modes(traj, probs, SUBMISSION_MODES)  # what the submission holds
+            scored = local_to_global(scored, origin)
             final_yaw = kin["final_yaw"] + origin[:, 2:3]  # relative → global heading
-            offroad = np.zeros(top.shape[:2], bool)
+            offroad = np.zeros(scored.shape[:2], bool)
+            polygon = np.zeros(top.shape[:2], bool)
             lanes = np.full(top.shape[:2], -1, np.int64)
             names = np.asarray(batch.map_names)
             for name in sorted(set(batch.map_names)):  # one vectorised pass per map, not per sample
                 rows = np.flatnonzero(names == name)
-                offroad[rows] = offroad_modes(
-                    glob[rows], self.maps.drivable_area(name), self.offroad_substeps
-                )
+                offroad[rows] = offroad_modes(scored[rows], self.maps.drivable_raster(name))
+                if self.polygon_offroad:
+                    polygon[rows] = offroad_polygon_modes(
+                        glob[rows], self.maps.drivable_area(name), self.offroad_substeps
+                    )
                 graph = self.maps.lane_graph(name)
                 lanes[rows] = nearest_lanes(
                     glob[rows, :, -1].reshape(-1, 2),
@@ -346,6 +371,8 @@ class MetricAccumulator:
                     self.lane_max_dist,
                 ).reshape(rows.size, -1)
             out["OffRoadRate"] = offroad.mean(axis=1)
+            if self.polygon_offroad:
+                out["OffRoadRatePolygon"] = polygon.mean(axis=1)
             out[f"lanes_{dk}"] = count_distinct(lanes)
         return out
 

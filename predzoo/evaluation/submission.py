@@ -7,9 +7,14 @@ scores and what the challenge server accepts (at most 25 modes per target). pred
 agent frame; :func:`~predzoo.evaluation.maps.local_to_global` converts with the devkit's
 ``convert_local_coords_to_global`` rotation, the exact inverse of the adapter's frame.
 
-Modes are written most likely first (the devkit re-ranks them by probability anyway). Coordinates and
-probabilities are written as float64, and Python's JSON writes floats exactly, so reading a file back
-gives the written arrays bit for bit.
+Modes are written most likely first, in predzoo's ranking (:func:`~predzoo.evaluation.metrics.rank_modes`:
+by probability, ties in the order the decoder gives). The devkit re-ranks them with
+``np.flip(np.argsort(probs))``, which would reverse or scramble tied modes, so the probabilities are
+written strictly decreasing (:func:`devkit_probabilities`): a tied probability is raised by the fewest
+float64 ULPs that make it larger than the next one (at most K ULPs, ~1e-16 for p ~ 0.1), and every
+untied value is written unchanged. No epsilon to choose, no metric changes, and the devkit ranks the
+modes exactly as predzoo does. Coordinates and probabilities are written as float64, and Python's JSON
+writes floats exactly, so reading a file back gives the written arrays bit for bit.
 """
 
 from __future__ import annotations
@@ -33,16 +38,36 @@ if TYPE_CHECKING:
     from predzoo.model.types import Prediction
 
 
+def devkit_probabilities(probs: np.ndarray) -> np.ndarray:
+    """(B, K) float64 copy of ranked probabilities (non-increasing rows), made strictly decreasing.
+
+    From the last mode backwards: ``q_K = p_K`` and ``q_i = max(p_i, nextafter(q_{i+1}, +inf))``. So
+    ``q >= p``, ``q`` differs from ``p`` only inside runs of ties (by a few ULPs), and any sort by
+    ``q`` — stable or not, ascending then flipped as the devkit does — gives the order of the rows.
+    A loop over the K columns, vectorised over B.
+    """
+    q = as_numpy(probs).copy()
+    if q.ndim != 2:
+        raise ValueError(f"probabilities must be (B, K), got shape {q.shape}")
+    if np.any(np.diff(q, axis=1) > 0):
+        raise ValueError("probabilities must be ranked (non-increasing along each row)")
+    for i in range(q.shape[1] - 2, -1, -1):
+        q[:, i] = np.maximum(q[:, i], np.nextafter(q[:, i + 1], np.inf))
+    return q
+
+
 def to_devkit(
     prediction: Prediction, batch: Batch, max_modes: int = MAX_NUMBER_OF_MODES
 ) -> list[DevkitPrediction]:
-    """One devkit ``Prediction`` per sample of ``batch``: global-frame modes, most likely first.
+    """One devkit ``Prediction`` per sample of ``batch``: global-frame modes, most likely first, with
+    strictly decreasing probabilities (:func:`devkit_probabilities`) so the devkit keeps that order.
 
     :param max_modes: keep at most this many modes, the most likely (the challenge accepts 25).
     """
     if max_modes > MAX_NUMBER_OF_MODES:
         raise ValueError(f"the challenge accepts at most {MAX_NUMBER_OF_MODES} modes, not {max_modes}")
     traj, probs = top_modes(prediction.traj, prediction.probs, max_modes)
+    probs = devkit_probabilities(probs)
     glob = local_to_global(traj, as_numpy(batch.origin))
     out = []
     for token, modes, p in zip(batch.tokens, glob, probs, strict=True):
