@@ -122,9 +122,42 @@ def test_a_standing_mode_keeps_the_present_heading():
     still = np.zeros((F, 2))
     creep = straight(10.0)
     creep[-3:] = creep[-4] + np.array([[0.05, 0.0], [0.1, 0.0], [0.15, 0.0]])  # stops, then jitters sideways
-    kin = mode_kinematics(np.stack([still, creep]))
-    np.testing.assert_allclose(kin["final_yaw"], [0.0, 0.0], atol=1e-12)
+    inch = np.stack([np.linspace(0.0, 0.3, F), np.zeros(F)], axis=1)  # 0.3 m sideways in 6 s: no heading
+    kin = mode_kinematics(np.stack([still, creep, inch]))
+    # the jitter is only 0.15 m of the last metre-plus of path (5 m, the last real step): barely turns it
+    np.testing.assert_allclose(kin["final_yaw"], [0.0, -math.atan2(0.15, 5.0), 0.0], atol=1e-12)
     assert kin["mean_speed"][0] == 0.0
+
+
+def test_final_heading_is_the_direction_of_the_last_metre_of_movement():
+    left_turn = straight(6.0)
+    left_turn[-2:] = left_turn[-3] + np.array([[-3.0, 0.0], [-6.0, 0.0]])  # ends heading to the left (−x)
+    right_turn = straight(6.0)
+    right_turn[-1] = right_turn[-2] + np.array([1.5, 0.0])  # the last 1.5 m to the right (+x)
+    reverse = -straight(2.0)  # backwards along the heading: ±π, wrapped to π
+    # a 45° move to (2, 2), then 20 cm straight on: the last point ≥ 1 m from the end is the start
+    diagonal = np.zeros((F, 2))
+    diagonal[:] = [2.0, 2.0]
+    diagonal[-1] = [2.0, 2.2]
+    kin = mode_kinematics(np.stack([left_turn, right_turn, reverse, diagonal]))
+    expected = [math.pi / 2, -math.pi / 2, math.pi, math.atan2(2.2, 2.0) - math.pi / 2]
+    np.testing.assert_allclose(kin["final_yaw"], expected, atol=1e-12)
+    # with a 10 cm threshold the 20 cm creep straight on is the last movement: heading 0
+    short = mode_kinematics(diagonal[None], heading_dist=0.1)["final_yaw"]
+    np.testing.assert_allclose(short, [0.0], atol=1e-12)
+
+
+def test_heading_variance_on_distinct_turns():
+    left = straight(6.0)
+    left[-1] = left[-2] + [-3.0, 0.0]
+    right = straight(6.0)
+    right[-1] = right[-2] + [3.0, 0.0]
+    modes = np.stack([straight(6.0), left, right, straight(6.0)])
+    acc = MetricAccumulator()
+    acc.update(pred(modes[None], np.full((1, 4), 0.25)), fake_batch(straight(6.0)[None]))
+    r = acc.compute()
+    assert r["var_yaw_10"] == pytest.approx(np.var([0.0, math.pi / 2, -math.pi / 2, 0.0]))  # π²/8
+    assert r["var_yaw_10"] == pytest.approx(math.pi**2 / 8)
 
 
 def test_only_the_top_10_modes_count_for_diversity():

@@ -36,15 +36,23 @@ F predicted points themselves (optionally ``offroad_substeps`` linear sub-points
 prepared union of the ``drivable_area`` polygons with ``shapely.contains_xy`` (a point on the boundary
 is off-road), over the top-10 modes. It is not the paper's figure.
 
-**Diversity over the top-10 modes** (paper §5, Tables 4–5), averaged over samples. Each mode's
+**Diversity over the top-10 modes** (paper §5, Tables 4–5), averaged over samples. The paper defines
+them in words only: "To measure lateral diversity, we report the average number of distinct final lanes
+reached, and the variance of final heading angle of the target vehicle (σ²yaw) for the set of K
+trajectories. To measure longitudinal diversity, we report the variance of average speeds (σ²speed) and
+accelerations (σ²acc) for the set of K trajectories." The readings of those words below are predzoo's;
+the reference implementation has no diversity metrics to follow. Each mode's
 kinematics come from its F points at 2 Hz (Δt = 0.5 s) with the target's present position (0, 0)
 prepended, so there are F steps ``d_t = p_t − p_{t−1}``:
 
 - speed ``s_t = |d_t| / Δt`` (m/s); average speed = mean of the F step speeds;
 - acceleration ``a_t = (s_t − s_{t−1}) / Δt`` for t = 2 … F (signed, along the path, m/s²); average
   acceleration = their mean, ``(s_F − s_1) / ((F − 1) Δt)``: braking modes are negative;
-- final heading = direction of the last step longer than ``still_step`` (0.2 m, i.e. 0.4 m/s); a mode
-  that never moves that far keeps the target's present heading. It is taken relative to the target's
+- final heading = direction of the mode's last movement of at least ``heading_dist`` (1 m): from the
+  latest earlier point (the present position included) that lies ``heading_dist`` or more from the final
+  point, to the final point. A step-by-step heading would be noise for a mode that creeps or stands
+  (a 5 cm jitter at a stop line points anywhere); a mode that never gets ``heading_dist`` from its
+  final point keeps the target's present heading. It is taken relative to the target's
   present heading and wrapped to (−π, π] (rad), so straight-on is 0 and the wrap is behind the target.
 
 - ``var_yaw_10`` (rad²), ``var_speed_10`` ((m/s)²), ``var_acc_10`` ((m/s²)²): the population variance
@@ -196,24 +204,28 @@ def offroad_polygon_modes(
 # ------------------------------------------------------------------------------------------ diversity
 
 
-def mode_kinematics(traj: np.ndarray, dt: float = 0.5, still_step: float = 0.2) -> dict[str, np.ndarray]:
+def mode_kinematics(traj: np.ndarray, dt: float = 0.5, heading_dist: float = 1.0) -> dict[str, np.ndarray]:
     """Per-mode (…) ``final_yaw`` (rad, relative to the target's present heading, wrapped),
     ``mean_speed`` (m/s) and ``mean_acc`` (m/s²) of agent-frame trajectories (…, F, 2).
 
-    The present position (0, 0) is prepended so that the first step counts; see the module docstring.
+    Paper §5: "the variance of final heading angle of the target vehicle (σ²yaw) for the set of K
+    trajectories" and "the variance of average speeds (σ²speed) and accelerations (σ²acc)". The paper
+    defines them in words only; the definitions here are in the module docstring. The present position
+    (0, 0) is prepended so that the first step counts.
     """
     traj = as_numpy(traj)
     start = np.zeros((*traj.shape[:-2], 1, 2))
-    steps = np.diff(np.concatenate([start, traj], axis=-2), axis=-2)  # (…, F, 2)
-    length = np.linalg.norm(steps, axis=-1)
-    speed = length / dt
+    path = np.concatenate([start, traj], axis=-2)  # (…, F + 1, 2), the present position first
+    steps = np.diff(path, axis=-2)  # (…, F, 2)
+    speed = np.linalg.norm(steps, axis=-1) / dt
     acc = np.diff(speed, axis=-1) / dt
-    heading = np.arctan2(steps[..., 1], steps[..., 0])  # agent frame, π/2 = straight on
-    moving = length > still_step
-    idx = np.arange(length.shape[-1])
-    last = np.max(np.where(moving, idx, -1), axis=-1)  # last moving step, −1 if none
-    final = np.take_along_axis(heading, np.maximum(last, 0)[..., None], axis=-1)[..., 0]
-    final = np.where(last >= 0, final, np.pi / 2)
+    # final heading: from the latest earlier point at least heading_dist from the final point
+    back = path[..., -1:, :] - path[..., :-1, :]  # (…, F, 2): final point minus each earlier point
+    far = np.linalg.norm(back, axis=-1) >= heading_dist
+    idx = np.arange(far.shape[-1])
+    last = np.max(np.where(far, idx, -1), axis=-1)  # −1: never that far from its end
+    chord = np.take_along_axis(back, np.maximum(last, 0)[..., None, None], axis=-2)[..., 0, :]
+    final = np.where(last >= 0, np.arctan2(chord[..., 1], chord[..., 0]), np.pi / 2)  # π/2 = straight on
     mean_acc = acc.mean(-1) if acc.shape[-1] else np.zeros(speed.shape[:-1])
     return {"final_yaw": wrap_angle(final - np.pi / 2), "mean_speed": speed.mean(-1), "mean_acc": mean_acc}
 
@@ -273,7 +285,7 @@ class MetricAccumulator:
     :param miss_threshold: metres; a mode at least this far from the ground truth at some point misses.
     :param diversity_k: the top modes that offroad and diversity metrics look at (10).
     :param frequency_hz: the rate of the predicted points (2 Hz) for speeds and accelerations.
-    :param still_step: metres per step below which a step gives no heading (0.2).
+    :param heading_dist: metres of a mode's last movement that give its final heading (1).
     :param lane_yaw: yaw agreement (rad) of a final point with a lane pose (π/4).
     :param lane_max_dist: metres within which a final point may reach a lane pose (5).
     :param polygon_offroad: also report ``OffRoadRatePolygon`` (the exact-polygon test, not the paper's).
@@ -287,7 +299,7 @@ class MetricAccumulator:
         miss_threshold: float = MISS_THRESHOLD,
         diversity_k: int = DIVERSITY_K,
         frequency_hz: float = 2.0,
-        still_step: float = 0.2,
+        heading_dist: float = 1.0,
         lane_yaw: float = math.pi / 4,
         lane_max_dist: float = 5.0,
         polygon_offroad: bool = False,
@@ -298,7 +310,7 @@ class MetricAccumulator:
         self.miss_threshold = miss_threshold
         self.diversity_k = diversity_k
         self.dt = 1.0 / frequency_hz
-        self.still_step = still_step
+        self.heading_dist = heading_dist
         self.lane_yaw = lane_yaw
         self.lane_max_dist = lane_max_dist
         self.polygon_offroad = polygon_offroad
@@ -337,9 +349,11 @@ class MetricAccumulator:
         out = displacement_metrics(traj, probs, gt, self.ks, self.miss_threshold)
 
         top, _ = top_modes(traj, probs, self.diversity_k)  # (B, k, F, 2)
-        kin = mode_kinematics(top, self.dt, self.still_step)
+        kin = mode_kinematics(top, self.dt, self.heading_dist)
         dk = self.diversity_k
+        # "the variance of final heading angle of the target vehicle (σ²yaw) for the set of K trajectories"
         out[f"var_yaw_{dk}"] = kin["final_yaw"].var(axis=1)
+        # "the variance of average speeds (σ²speed) and accelerations (σ²acc) for the set of K trajectories"
         out[f"var_speed_{dk}"] = kin["mean_speed"].var(axis=1)
         out[f"var_acc_{dk}"] = kin["mean_acc"].var(axis=1)
 
@@ -370,9 +384,11 @@ class MetricAccumulator:
                     self.lane_yaw,
                     self.lane_max_dist,
                 ).reshape(rows.size, -1)
+            # "The offroad rate measures the fraction of predictions that are off the road" (the devkit's)
             out["OffRoadRate"] = offroad.mean(axis=1)
             if self.polygon_offroad:
                 out["OffRoadRatePolygon"] = polygon.mean(axis=1)
+            # "the average number of distinct final lanes reached"
             out[f"lanes_{dk}"] = count_distinct(lanes)
         return out
 

@@ -20,6 +20,7 @@ Everything around it (unique points, the ≤ 3-point case, the pixel look-up) is
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -194,7 +195,9 @@ def devkit_paths(modes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         owner.append(few[m])
     for i in np.flatnonzero(count > 3):  # FITPACK, as the devkit calls it (see the module docstring)
         unique = modes[i][keep[i]]
-        tck, _ = interpolate.splprep([unique[:, 0], unique[:, 1]], k=3, s=SPLINE_SMOOTHING)
+        with warnings.catch_warnings():  # FITPACK's "s too small" note: the devkit gets the same spline
+            warnings.simplefilter("ignore", RuntimeWarning)
+            tck, _ = interpolate.splprep([unique[:, 0], unique[:, 1]], k=3, s=SPLINE_SMOOTHING)
         x, y = interpolate.splev(u, tck)
         pts.append(np.stack([x, y], -1))
         owner.append(np.full(SPLINE_POINTS, i))
