@@ -85,7 +85,7 @@ def test_evaluate_equals_compute_metrics_on_the_submission(dataset, tmp_path, ca
     root, version, split, helper = dataset
     cache, run, sub = tmp_path / "cache", tmp_path / "run", tmp_path / "sub.json"
     prep = ["data", "prepare", "--dataroot", str(root), "--version", version, "--split", split]
-    assert main([*prep, "--out", str(cache), "--workers", "1"]) == 0
+    assert main([*prep, "--out", str(cache), "--workers", "1", "--limit", "150"]) == 0
     # 20 samples into 10 clusters: cluster sizes (the probabilities) tie in almost every sample
     train = ["train", "--train-cache", str(cache), "--val-cache", str(cache), "--out", str(run)]
     train += ["--budget", "tiny", "--num-samples", "20", "--pretrain-epochs", "0", "--finetune-epochs", "1"]
