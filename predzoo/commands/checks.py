@@ -67,9 +67,9 @@ def check_device(name: str) -> str:
     return name
 
 
-def check_positive(flag: str, value: int | None) -> None:
-    if value is not None and value < 1:
-        raise PredzooError(f"{flag} must be at least 1, got {value}")
+def check_at_least(flag: str, value: int | None, least: int = 1) -> None:
+    if value is not None and value < least:
+        raise PredzooError(f"{flag} must be at least {least}, got {value}")
 
 
 def check_training_args(args: argparse.Namespace) -> None:
@@ -78,8 +78,10 @@ def check_training_args(args: argparse.Namespace) -> None:
     check_device(args.device)
     if getattr(args, "dataroot", None) is None and hasattr(args, "preset"):
         check_sumo_preset(args.preset)
-    for flag in ("seeds", "jobs", "pretrain_epochs", "finetune_epochs", "batch_size", "num_samples"):
-        check_positive(f"--{flag.replace('_', '-')}", getattr(args, flag, None))
+    for flag in ("seeds", "jobs", "batch_size", "num_samples"):
+        check_at_least(f"--{flag.replace('_', '-')}", getattr(args, flag, None))
+    for flag in ("pretrain_epochs", "finetune_epochs"):  # one stage may be skipped
+        check_at_least(f"--{flag.replace('_', '-')}", getattr(args, flag, None), least=0)
     optimizer = getattr(args, "optimizer", None)
     if optimizer is not None:
         from predzoo.training.config import OPTIMIZERS
