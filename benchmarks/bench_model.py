@@ -38,7 +38,7 @@ def _info(benchmark, model, batch, per_sample: bool) -> None:
         parameters=model.num_parameters(),
         batch=batch.size,
         nodes=batch.max_nodes,
-        samples=model.decoder.config.num_samples,
+        samples=model.decoder.num_samples(),
         modes=model.decoder.config.num_modes,
         threads=torch.get_num_threads(),
     )

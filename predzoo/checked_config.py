@@ -1,7 +1,7 @@
 """Checked construction of the frozen config dataclasses that plugins declare.
 
 One place turns loose values (``registry.toml`` tables, CLI overrides, keyword arguments) into a plugin's
-``Config``, so every caller gets the same messages: ``decoder.pgp.num_samples: expected int, got str``
+``Config``, so every caller gets the same messages: ``decoder.pgp.train_samples: expected int, got str``
 or ``encoder.gat2: unknown key 'num_layer' (known: ...; did you mean 'num_layers'?)``.
 """
 

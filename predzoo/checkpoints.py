@@ -55,11 +55,14 @@ def load_checkpoint(path: str | Path, run: RunConfig | None = None) -> dict[str,
 def build_model(run: RunConfig) -> Predictor:
     """The run's model, its parameters initialised from the run's seed."""
     options = dict(run.decoder_options)
-    if run.num_samples:
+    counts = {"train_samples": run.train_samples, "eval_samples": run.eval_samples}
+    if any(counts.values()):
         presets = load_presets()
         plugin = presets.decoder(run.decoder).plugin if run.decoder in presets.decoders else run.decoder
-        if "num_samples" in {f.name for f in dataclasses.fields(get_decoder_cls(plugin).Config)}:
-            options.setdefault("num_samples", run.num_samples)
+        fields = {f.name for f in dataclasses.fields(get_decoder_cls(plugin).Config)}
+        for name, value in counts.items():
+            if value and name in fields:
+                options.setdefault(name, value)
     torch.manual_seed(run.seed)
     return build_predictor(run.encoder, run.decoder, **options)
 

@@ -49,7 +49,8 @@ ROOT = Path(__file__).resolve().parents[1]
 TINY = {
     "pretrain_epochs": 1,
     "finetune_epochs": 0,
-    "num_samples": 40,
+    "train_samples": 40,
+    "eval_samples": 40,
     "train_limit": 48,
     "val_limit": 32,
     "batch_size": 16,
@@ -67,10 +68,12 @@ graph_layer = "gat"
 num_layers = 2
 
 [decoder.pgp]
-num_samples = 40
+train_samples = 40
+eval_samples = 40
 
 [decoder.lv_only]
-num_samples = 40
+train_samples = 40
+eval_samples = 40
 
 [decoder.broken]
 description = "MTP predicting 6 points of a 12-point future: fails in its first training step"

@@ -21,7 +21,7 @@ def small_model(encoder: str, decoder: str, seed: int = 0, **options) -> Predict
     """A preset model with few samples, so the suite stays fast."""
     torch.manual_seed(seed)
     if decoder in SAMPLING:
-        options = {"num_samples": 40, **options}
+        options = {"train_samples": 40, "eval_samples": 40, **options}
     return build_predictor(encoder, decoder, registry=PRESETS, **options)
 
 
@@ -62,7 +62,9 @@ def test_every_combination_runs_forward_and_backward(encoder, decoder, batch):
 def test_each_decoder_overfits_a_small_batch(decoder):
     batch = collate(random_batch_samples(5, 4))
     model = (
-        small_model("gat1", decoder, num_samples=30) if decoder in SAMPLING else small_model("gat1", decoder)
+        small_model("gat1", decoder, train_samples=30, eval_samples=30)
+        if decoder in SAMPLING
+        else small_model("gat1", decoder)
     )
     model.set_stage("pretrain")
     opt = torch.optim.Adam(model.parameters(), lr=5e-3)
@@ -133,8 +135,8 @@ def test_stage_and_options_are_checked():
         small_model("gat2", "mtp").set_stage("warmup")
     with pytest.raises(PluginError, match="num_sample"):
         build_predictor("gat2", "pgp", registry=PRESETS, num_sample=3)
-    with pytest.raises(PluginError, match="num_samples"):
-        build_predictor("gat2", "pgp", registry=PRESETS, num_samples="many")
+    with pytest.raises(PluginError, match="train_samples"):
+        build_predictor("gat2", "pgp", registry=PRESETS, train_samples="many")
 
 
 def test_reference_sizes():
@@ -143,7 +145,11 @@ def test_reference_sizes():
     assert policy.edge_mlp.head.linear.in_features == 98  # [h_motion, h_u, h_v, one-hot type]
     assert model.decoder.attention.num_heads == 32 and model.decoder.attention.embed_dim == 128
     assert model.decoder.trajectory.head.linear.in_features == 32 + 128 + 5
-    assert model.decoder.config.num_samples == 1000 and model.decoder.config.num_modes == 10
+    assert (
+        model.decoder.config.train_samples == 200
+        and model.decoder.config.eval_samples == 1000
+        and model.decoder.config.num_modes == 10
+    )
     assert 80_000 < model.num_parameters() < 90_000
 
 

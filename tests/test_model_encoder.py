@@ -144,7 +144,9 @@ def test_sample_without_nodes_or_agents_is_finite():
     batch = collate([*random_batch_samples(4, 2), empty])
     for decoder in ("pgp", "goals_lv", "mtp"):
         torch.manual_seed(0)
-        model = build_predictor("gat2", decoder, num_samples=20) if decoder != "mtp" else None
+        model = (
+            build_predictor("gat2", decoder, train_samples=20, eval_samples=20) if decoder != "mtp" else None
+        )
         model = model or build_predictor("gat2", decoder)
         for stage in ("pretrain", "finetune"):
             pred = model.set_stage(stage)(batch, generator=torch.Generator().manual_seed(0))

@@ -109,16 +109,16 @@ def test_builtins_come_from_predzoos_own_entry_points():
 
 
 def test_get_decoder_builds_with_checked_options():
-    dec = get_decoder("pgp", num_samples=64)
-    assert dec.config.num_samples == 64 and get_decoder_cls("pgp").Config().num_samples == 1000
+    dec = get_decoder("pgp", train_samples=64)
+    assert dec.config.train_samples == 64 and get_decoder_cls("pgp").Config().eval_samples == 1000
     with pytest.raises(
         PluginError, match=r"unknown decoder 'pgpp' \(registered decoders: goals_lv, .*did you mean 'pgp'"
     ):
         get_decoder("pgpp")
-    with pytest.raises(PluginError, match=r"unknown key 'num_sample'.*did you mean 'num_samples'"):
-        get_decoder("pgp", num_sample=3)
-    with pytest.raises(PluginError, match="num_samples: expected int, got str"):
-        get_decoder("pgp", num_samples="3")
+    with pytest.raises(PluginError, match=r"unknown key 'train_sample'.*did you mean 'train_samples'"):
+        get_decoder("pgp", train_sample=3)
+    with pytest.raises(PluginError, match="train_samples: expected int, got str"):
+        get_decoder("pgp", train_samples="3")
 
 
 @pytest.mark.parametrize("name", ["gcn", "gat"])
@@ -286,7 +286,7 @@ def test_registry_toml_presets_and_tables():
         2,
     )
     assert not presets.encoder("suc").config.proximal_edges
-    assert presets.decoder("pgp").options["num_samples"] == 1000
+    assert presets.decoder("pgp").options["train_samples"] == 200
     tables = presets.tables()
     assert set(tables) == {
         "encoder_ablation",
@@ -329,11 +329,11 @@ def registry_with(tmp_path: Path, text: str) -> Path:
         ),
         ("[encoder.x.graph_layer_options]\nhead = 2\n", r"encoder.x.graph_layer_options: unknown key 'head'"),
         ('[decoder.fast]\nplugin = "pgq"\n', r"decoder.fast.plugin: unknown decoder 'pgq'"),
-        ("[decoder.pgp]\nnum_samples = 1.5\n", r"decoder.pgp.num_samples: expected int, got float"),
+        ("[decoder.pgp]\ntrain_samples = 1.5\n", r"decoder.pgp.train_samples: expected int, got float"),
         ('[decoder.pgp]\npolicy_hidden = ["a", 2]\n', r"decoder.pgp.policy_hidden: expected list of int"),
         (
-            "[decoder.pgp]\nnum_samples = 5\n",
-            r"registry.toml: decoder.pgp: num_samples \(5\) must be >= num_modes \(10\)",
+            "[decoder.pgp]\ntrain_samples = 5\n",
+            r"registry.toml: decoder.pgp: train_samples \(5\) must be >= num_modes \(10\)",
         ),
         ("[encoders.gat2]\n", r"top level: unknown key 'encoders'.*did you mean 'encoder'"),
         (

@@ -37,7 +37,7 @@ def blobs(sizes: list[int], spreads: list[float], seed: int = 0) -> torch.Tensor
 def test_equal_sizes_rank_the_tighter_cluster_first():
     sizes, spreads = [10, 10, 5, 10], [2.0, 0.5, 0.1, 1.0]
     samples = blobs(sizes, spreads)
-    dec = Clusterer(SamplingConfig(num_samples=35, num_modes=4))
+    dec = Clusterer(SamplingConfig(train_samples=35, eval_samples=35, num_modes=4))
     pred = dec.summarise(samples, torch.Generator().manual_seed(0))
     torch.testing.assert_close(pred.probs[0], torch.tensor([10, 10, 10, 5]) / 35.0)
     first_x = pred.traj[0, :, 0, 0]  # the blobs sit at x = 0, 100, 200, 300
@@ -97,7 +97,7 @@ def test_ward_ranks_match_the_reference_algorithm(seed):
 
 def test_ward_option_gives_reciprocal_rank_scores_most_likely_first():
     samples = blobs([10, 10, 5, 10], [2.0, 0.5, 0.1, 1.0])
-    dec = Clusterer(SamplingConfig(num_samples=35, num_modes=4, ranking="ward"))
+    dec = Clusterer(SamplingConfig(train_samples=35, eval_samples=35, num_modes=4, ranking="ward"))
     pred = dec.summarise(samples, torch.Generator().manual_seed(0))
     expected = torch.tensor([1.0, 1 / 2, 1 / 3, 1 / 4])
     torch.testing.assert_close(pred.probs[0], expected / expected.sum())

@@ -27,7 +27,8 @@ TINY = RunConfig(
     batch_size=16,
     train_limit=48,
     val_limit=32,
-    num_samples=40,
+    train_samples=40,
+    eval_samples=40,
 )
 
 

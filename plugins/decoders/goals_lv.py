@@ -1,7 +1,7 @@
 """Goals + LV: trajectories conditioned on a sampled goal node and a latent variable (appendix A.7).
 
 A goal header ``MLP([h_node, h_motion] → 32 → 32 → 1)`` scores every real node; a softmax over the nodes
-gives goal probabilities, from which ``num_samples`` goals are drawn. Multi-head attention (32 heads, 128
+gives goal probabilities, from which ``train_samples`` (``eval_samples`` in eval mode) goals are drawn. Multi-head attention (32 heads, 128
 dims) over all nodes gives C; ``MLP([h_motion, C, z, h_goal] → 128 → 24)`` gives each sample; K-means
 gives the modes. Pre-training decodes with the ground-truth goal (the node whose edge to the end state is
 in ``gt_edges``). Loss: winner-takes-all ADE on the modes + ``goal_weight`` × goal NLL.
@@ -55,7 +55,7 @@ class GoalsLVDecoder(SamplingDecoder):
         self, enc: EncoderOutput, targets: Targets | None = None, *, generator: torch.Generator | None = None
     ) -> Prediction:
         c = self.config
-        b, s = enc.batch_size, c.num_samples
+        b, s = enc.batch_size, self.num_samples()
         scores = self.goal_header(enc.nodes, enc.motion[:, None]).squeeze(-1)  # (B, N)
         goal_log_probs = masked_log_softmax(scores, enc.node_mask)  # −inf at padded nodes
         goals = sample_categorical(goal_log_probs.detach().exp(), s, generator)  # (B, S)

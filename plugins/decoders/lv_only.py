@@ -39,7 +39,7 @@ class LVOnlyDecoder(SamplingDecoder):
         self, enc: EncoderOutput, targets: Targets | None = None, *, generator: torch.Generator | None = None
     ) -> Prediction:
         c = self.config
-        b, s = enc.batch_size, c.num_samples
+        b, s = enc.batch_size, self.num_samples()
         context = self.attention(enc.motion, enc.nodes, enc.node_mask)
         z = latent_samples(b, s, c.latent_dim, context, generator)
         samples = self.trajectory(enc.motion[:, None], context[:, None], z)

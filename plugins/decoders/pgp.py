@@ -1,6 +1,6 @@
 """PGP: trajectories conditioned on lane-graph traversals and a latent variable (paper §4.2–4.3, A.5–A.6).
 
-The policy header samples ``num_samples`` traversals of ``horizon`` nodes; multi-head attention (32 heads,
+The policy header samples ``train_samples`` (``eval_samples`` in eval mode) traversals of ``horizon`` nodes; multi-head attention (32 heads,
 128 dims) with the query from h_motion aggregates the node encodings along each traversal (plus a fixed
 positional code for the order along the path, as in the public reference) into a context C;
 ``MLP([h_motion, C, z] → 128 → 24)`` with z ~ N(0, I₅) gives one trajectory per sample; batched K-means
@@ -74,7 +74,7 @@ class PGPDecoder(SamplingDecoder):
         self, enc: EncoderOutput, targets: Targets | None = None, *, generator: torch.Generator | None = None
     ) -> Prediction:
         c = self.config
-        b, s = enc.batch_size, c.num_samples
+        b, s = enc.batch_size, self.num_samples()
         policy = self.policy(enc)
         if targets is None:
             traversals = sample_traversals(policy, enc.start_node_mask, s, c.horizon, generator)

@@ -78,10 +78,15 @@ def check_training_args(args: argparse.Namespace) -> None:
     check_device(args.device)
     if getattr(args, "dataroot", None) is None and hasattr(args, "preset"):
         check_sumo_preset(args.preset)
-    for flag in ("seeds", "jobs", "batch_size", "num_samples"):
+    for flag in ("seeds", "jobs", "batch_size", "num_samples", "train_samples", "eval_samples"):
         check_at_least(f"--{flag.replace('_', '-')}", getattr(args, flag, None))
     for flag in ("pretrain_epochs", "finetune_epochs"):  # one stage may be skipped
         check_at_least(f"--{flag.replace('_', '-')}", getattr(args, flag, None), least=0)
+    recipe = getattr(args, "recipe", None)
+    if recipe is not None:
+        from predzoo.training.config import RECIPES
+
+        check_choice("recipe", recipe, RECIPES)
     optimizer = getattr(args, "optimizer", None)
     if optimizer is not None:
         from predzoo.training.config import OPTIMIZERS

@@ -30,12 +30,13 @@ from rich.markdown import Markdown
 
 from predzoo.commands.checks import check_training_args
 from predzoo.commands.data import progress_bar
+from predzoo.commands.run import add_sample_flags, sample_counts
 from predzoo.errors import PredzooError
 
 console = Console()
 
 #: ``--flag`` → RunConfig field, set on top of the budget
-OVERRIDES = ("pretrain_epochs", "finetune_epochs", "num_samples", "batch_size", "train_limit", "val_limit")
+OVERRIDES = ("pretrain_epochs", "finetune_epochs", "batch_size", "train_limit", "val_limit")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -96,6 +97,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     g = p.add_argument_group("overrides of the budget (RunConfig fields)")
     for name in OVERRIDES:
         g.add_argument(f"--{name.replace('_', '-')}", type=int, default=None, dest=name)
+    add_sample_flags(g)
     p.set_defaults(func=leaderboard_command)
 
 
@@ -156,6 +158,7 @@ def leaderboard_command(args: argparse.Namespace) -> int:
     shard = parse_shard(args.shard)
     source, preset = _source(args)
     overrides = {k: getattr(args, k) for k in OVERRIDES if getattr(args, k) is not None}
+    overrides.update(sample_counts(args))
     plan = build_plan(
         DataSpec.of(source, preset),
         tables=[t.strip() for t in args.tables.split(",") if t.strip()],

@@ -80,6 +80,18 @@ def parameter_counts(registry: str | None = None) -> dict[str, dict[str, int | s
     return counts
 
 
+def sample_counts(registry: str | None = None) -> dict[str, dict[str, int]]:
+    """``{decoder preset: {"train": S, "eval": S}}`` for the presets whose decoder samples."""
+    from predzoo.registry import get_decoder_cls, load_presets
+
+    out = {}
+    for name, preset in load_presets(registry).decoders.items():
+        config = get_decoder_cls(preset.plugin).make_config(**preset.options)
+        if hasattr(config, "train_samples"):
+            out[name] = {"train": config.train_samples, "eval": config.eval_samples}
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     rows = component_rows()
     if args.requirements:
@@ -90,8 +102,10 @@ def run(args: argparse.Namespace) -> int:
             print(f"{dist}=={version}")
         return 0
     params = parameter_counts(args.registry) if args.params else None
+    samples = sample_counts(args.registry) if args.params else None
     if args.json:
-        print(json.dumps({"components": rows, **({"parameters": params} if params else {})}, indent=2))
+        extra = {"parameters": params, "samples": samples} if params else {}
+        print(json.dumps({"components": rows, **extra}, indent=2))
         return 0
     console = Console()
     table = Table(title="predzoo plugins")
@@ -115,5 +129,11 @@ def run(args: argparse.Namespace) -> int:
         for enc, by_dec in params.items():
             cells = [f"{v:,}" if isinstance(v, int) else f"[red]{v}[/]" for v in by_dec.values()]
             ptable.add_row(enc, *cells)
+        if samples:
+            ptable.add_section()
+            ptable.add_row(
+                "samples (train / eval)",
+                *[f"{samples[d]['train']} / {samples[d]['eval']}" if d in samples else "–" for d in decoders],
+            )
         console.print(ptable)
     return 0

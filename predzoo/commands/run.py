@@ -22,7 +22,7 @@ from predzoo.commands.checks import check_model, check_training_args
 from predzoo.commands.data import progress_bar, synth_progress
 from predzoo.errors import PredzooError
 from predzoo.training.budgets import BUDGETS, budget
-from predzoo.training.config import RunConfig
+from predzoo.training.config import RECIPES, RunConfig
 
 #: wide enough for the metrics table when output goes to a file or a CI log
 console = Console(width=None if sys.stdout.isatty() else 160)
@@ -47,10 +47,13 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--finetune-epochs", type=int, default=None)
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--lr", type=float, default=None)
-    p.add_argument("--optimizer", default=None, help="adam (paper) or adamw_step (reference code)")
     p.add_argument(
-        "--num-samples", type=int, default=None, help="traversal samples per target (decoder option)"
+        "--recipe",
+        default=None,
+        help="optimiser settings on top of the budget: paper (Adam 1e-4) or reference (AdamW 1e-3, halved every 10 epochs)",
     )
+    p.add_argument("--optimizer", default=None, help="adam (paper) or adamw_step (reference code)")
+    add_sample_flags(p)
     p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:N (default cpu)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
 
@@ -84,13 +87,38 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run_config_from_args(args: argparse.Namespace, seed: int | None = None) -> RunConfig:
     fields: dict[str, Any] = {"encoder": args.encoder, "decoder": args.decoder, **budget(args.budget)}
     fields["seed"] = args.seed if seed is None else seed
+    if args.recipe is not None:
+        fields.update(RECIPES[args.recipe])
     for name in ("pretrain_epochs", "finetune_epochs", "batch_size", "lr", "optimizer"):
         value = getattr(args, name)
         if value is not None:
             fields[name] = value
-    if args.num_samples is not None:
-        fields["num_samples"] = args.num_samples
+    fields.update(sample_counts(args))
     return RunConfig.from_dict(fields)
+
+
+def add_sample_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--train-samples",
+        type=int,
+        default=None,
+        help="trajectory samples per target in training (paper: 200)",
+    )
+    p.add_argument(
+        "--eval-samples", type=int, default=None, help="trajectory samples per target at evaluation (1000)"
+    )
+    p.add_argument("--num-samples", type=int, default=None, help="set both sample counts at once")
+
+
+def sample_counts(args: argparse.Namespace) -> dict[str, int]:
+    """The RunConfig sample fields the flags set (``--num-samples`` both, the specific flags win)."""
+    out = {}
+    if args.num_samples is not None:
+        out = {"train_samples": args.num_samples, "eval_samples": args.num_samples}
+    for name in ("train_samples", "eval_samples"):
+        if getattr(args, name) is not None:
+            out[name] = getattr(args, name)
+    return out
 
 
 class TrainingView:

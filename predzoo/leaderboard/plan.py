@@ -380,7 +380,7 @@ def build_plan(
     """Read the registry (and plugin rows, unless ``extra_rows`` is given) and resolve every run.
 
     :param tables: ``--tables`` words: ``all``, a group of :data:`TABLE_GROUPS` or a table name.
-    :param overrides: RunConfig fields set on top of the budget (epochs, ``num_samples``, limits, ...).
+    :param overrides: RunConfig fields set on top of the budget (epochs, ``train_samples``, ``eval_samples``, limits, ...).
     """
     from predzoo.registry import list_decoders, plugin_leaderboard_rows
     from predzoo.training.budgets import budget as budget_fields

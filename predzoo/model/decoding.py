@@ -43,8 +43,10 @@ from predzoo.model.types import Prediction, Targets
 class SamplingConfig:
     """Options common to the decoders that cluster samples into modes."""
 
-    #: trajectories sampled per target before clustering.
-    num_samples: int = 1000
+    #: trajectories sampled per target before clustering, in training (paper A.5: 200).
+    train_samples: int = 200
+    #: the same at evaluation (the paper does not say; the reference samples 1000).
+    eval_samples: int = 1000
     #: K, the number of output modes.
     num_modes: int = 10
     #: Lloyd iterations of the batched K-means.
@@ -58,8 +60,9 @@ class SamplingConfig:
     ranking: Literal["size", "ward"] = "size"
 
     def __post_init__(self) -> None:
-        if self.num_samples < self.num_modes:
-            raise ValueError(f"num_samples ({self.num_samples}) must be >= num_modes ({self.num_modes})")
+        for name in ("train_samples", "eval_samples"):
+            if getattr(self, name) < self.num_modes:
+                raise ValueError(f"{name} ({getattr(self, name)}) must be >= num_modes ({self.num_modes})")
 
 
 def displacement(traj: Tensor, future: Tensor) -> Tensor:
@@ -77,7 +80,14 @@ def winner_takes_all(traj: Tensor, future: Tensor, valid: Tensor | None = None) 
 
 
 class SamplingDecoder(Decoder):
-    """Base class for decoders that draw ``num_samples`` trajectories and cluster them into K modes."""
+    """Base class for decoders that draw S trajectories and cluster them into K modes.
+
+    S is ``train_samples`` in training mode and ``eval_samples`` in eval mode (:meth:`num_samples`).
+    """
+
+    def num_samples(self) -> int:
+        """Samples to draw now: the training count in training mode, the evaluation count otherwise."""
+        return self.config.train_samples if self.training else self.config.eval_samples
 
     def summarise(self, samples: Tensor, generator: torch.Generator | None = None) -> Prediction:
         """Cluster ``samples`` (B, S, F, 2) into K modes, most likely first (see ``config.ranking``)."""

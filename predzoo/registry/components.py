@@ -2,9 +2,9 @@
 
 >>> list_decoders()
 ['goals_lv', 'lv_only', 'mtp', 'pgp', 'traversal_only']
->>> get_decoder_cls("pgp").Config().num_samples
+>>> get_decoder_cls("pgp").Config().eval_samples
 1000
->>> decoder = get_decoder("pgp", num_samples=200)
+>>> decoder = get_decoder("pgp", train_samples=100)
 
 Components come from the plugins' ``predzoo_register_*`` hooks (:mod:`predzoo.hookspecs`), called once
 per plugin manager (:mod:`predzoo.registry.plugin_manager`). A name registered twice is an error naming both providers, never "last

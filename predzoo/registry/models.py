@@ -4,7 +4,7 @@ The model package never looks anything up by name; it is built here, from classe
 so the dependency runs one way (registry → model).
 
 >>> model = build_predictor("gat2", "pgp")               # registry.toml presets
->>> model = build_predictor("gat2", "pgp", num_samples=200)  # a decoder option overridden
+>>> model = build_predictor("gat2", "pgp", eval_samples=200)  # a decoder option overridden
 """
 
 from __future__ import annotations

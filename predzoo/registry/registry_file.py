@@ -10,7 +10,7 @@ Layout (see the file itself for the paper's settings)::
 
     [decoder.pgp]                       # a decoder preset: the plugin's Config fields
     plugin = "pgp"                      # optional, defaults to the preset name
-    num_samples = 1000
+    train_samples = 200
 
     [leaderboard.encoder_ablation]      # one table of the leaderboard
     caption = "Encoder ablations"

@@ -1,8 +1,12 @@
 """Named training budgets: how long a run trains, chosen to fit the machine and the data.
 
 ``quick`` fits the README's first run on 2 CPU cores (SUMO-town quick, a few minutes of training);
-``full`` is for SUMO-town full on a workstation; ``paper`` is the paper's schedule for real nuScenes on a
-GPU (appendix A.6: batch 32, Adam 1e-3, pre-training then fine-tuning).
+``full`` is for SUMO-town full on a workstation; ``paper`` is exactly the paper's schedule, for real
+nuScenes on a GPU (appendix A.5-A.6: Adam at 1e-4, batch 32, 100 pre-training + 100 fine-tuning epochs,
+200 trajectory samples in training; 1000 at evaluation, as the reference).
+
+The short budgets choose their own learning rate, by a sweep on SUMO-town quick
+(``benchmarks/RESULTS.md``, "Learning rate of the short budgets"): 1e-4 learns too little in 12 epochs.
 """
 
 from __future__ import annotations
@@ -17,11 +21,33 @@ BUDGETS: dict[str, dict[str, Any]] = {
         "finetune_epochs": 1,
         "train_limit": 256,
         "val_limit": 64,
-        "num_samples": 100,
+        "train_samples": 100,
+        "eval_samples": 100,
+        "lr": 1e-3,
     },
-    "quick": {"pretrain_epochs": 4, "finetune_epochs": 8, "num_samples": 200},
-    "full": {"pretrain_epochs": 10, "finetune_epochs": 20},
-    "paper": {"pretrain_epochs": 100, "finetune_epochs": 100, "optimizer": "adam", "lr": 1e-3},
+    "quick": {
+        "pretrain_epochs": 4,
+        "finetune_epochs": 8,
+        "train_samples": 200,
+        "eval_samples": 1000,
+        "lr": 1e-3,
+    },
+    "full": {
+        "pretrain_epochs": 10,
+        "finetune_epochs": 20,
+        "train_samples": 200,
+        "eval_samples": 1000,
+        "lr": 1e-3,
+    },
+    "paper": {
+        "pretrain_epochs": 100,
+        "finetune_epochs": 100,
+        "batch_size": 32,
+        "optimizer": "adam",
+        "lr": 1e-4,
+        "train_samples": 200,
+        "eval_samples": 1000,
+    },
 }
 
 

@@ -1,8 +1,8 @@
 """The run config: what to train, on what budget, with which optimiser — everything a run's result depends on.
 
-Defaults follow the paper (appendix A.6): Adam at 1e-3, batch 32, pre-training along ground-truth
-traversals, then fine-tuning on sampled ones. The reference code's AdamW with step decay is the named
-alternative ``optimizer = "adamw_step"``.
+Defaults follow the paper (appendix A.6): Adam at 1e-4, batch 32, pre-training along ground-truth
+traversals, then fine-tuning on sampled ones. The reference code's recipe (AdamW at 1e-3, halved every
+10 epochs) is the named alternative :data:`RECIPES` ``["reference"]`` (``--recipe reference``).
 """
 
 from __future__ import annotations
@@ -16,6 +16,12 @@ from typing import Any
 from predzoo.errors import PluginError
 
 OPTIMIZERS = ("adam", "adamw_step")
+#: named optimiser settings: the paper's (appendix A.6) and the public reference code's
+#: (nachiket92/PGP configs: AdamW, lr 1e-3, StepLR step 10, gamma 0.5).
+RECIPES: dict[str, dict[str, Any]] = {
+    "paper": {"optimizer": "adam", "lr": 1e-4, "lr_step_epochs": 0},
+    "reference": {"optimizer": "adamw_step", "lr": 1e-3, "lr_step_epochs": 10, "lr_gamma": 0.5},
+}
 
 
 @dataclass(frozen=True)
@@ -30,16 +36,18 @@ class RunConfig:
     finetune_epochs: int = 8
     batch_size: int = 32
     optimizer: str = "adam"
-    lr: float = 1e-3
+    lr: float = 1e-4
     weight_decay: float = 0.0
     #: step decay (``adamw_step``; also applied to ``adam`` when ``lr_step_epochs`` > 0): lr × gamma every N epochs.
     lr_step_epochs: int = 0
     lr_gamma: float = 0.5
     grad_clip: float = 10.0
     flip_prob: float = 0.5
-    #: traversal / latent samples per target for decoders that sample (0: the preset's value). A budget
-    #: setting, so decoders without a ``num_samples`` option ignore it.
-    num_samples: int = 0
+    #: trajectory samples per target in training and at evaluation, for decoders that sample (0: the
+    #: preset's value; paper A.5: 200 in training; the reference evaluates with 1000). Budget settings,
+    #: so decoders without these options ignore them.
+    train_samples: int = 0
+    eval_samples: int = 0
     #: decoder preset overrides, checked against the decoder's Config (an unknown key is an error).
     decoder_options: dict[str, Any] = field(default_factory=dict)
     #: the first N training / validation samples only (0 = all): for smoke tests and tiny leaderboards.
@@ -61,6 +69,11 @@ class RunConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> RunConfig:
         known = {f.name: f for f in dataclasses.fields(cls)}
+        if "num_samples" in data:  # checkpoints before 0.2 had one count for training and evaluation
+            data = dict(data)
+            count = data.pop("num_samples")
+            data.setdefault("train_samples", count)
+            data.setdefault("eval_samples", count)
         unknown = sorted(set(data) - set(known))
         if unknown:
             raise PluginError(

@@ -242,7 +242,7 @@ def _optimizer(run: RunConfig, model: nn.Module) -> torch.optim.Optimizer:
 def _scheduler(
     run: RunConfig, optimizer: torch.optim.Optimizer
 ) -> torch.optim.lr_scheduler.LRScheduler | None:
-    step = run.lr_step_epochs or (max(1, run.epochs // 3) if run.optimizer == "adamw_step" else 0)
+    step = run.lr_step_epochs or (10 if run.optimizer == "adamw_step" else 0)
     if step <= 0:
         return None
     return torch.optim.lr_scheduler.StepLR(optimizer, step_size=step, gamma=run.lr_gamma)
