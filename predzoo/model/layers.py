@@ -9,6 +9,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -262,8 +263,11 @@ class AttentionPool(nn.Module):
         """Attention of each path's owner's query over the nodes along the path.
 
         Keys and values are ``W(h_node + p_t)``, ``p_t`` an optional code for the position along the path.
-        Since the query depends only on the batch element, the per-head scores ``q · W_k h_node`` are
-        computed once per node and gathered, instead of projecting every (path, position) pair.
+        The query depends only on the batch element, so everything is split into per-node and
+        per-position terms computed once (scores ``q·W_k h_n`` and ``q·W_k p_t``, values ``W_v h_n`` and
+        ``W_v p_t``); per path only a gather of those scores, a softmax and a weighted sum remain, done by
+        :class:`_PathAttention` in cache-sized chunks of paths sorted by length, so no
+        ``(paths × positions × embed_dim)`` tensor is ever materialised (issue 10).
 
         :param query: ``(B, query_dim)``; :param nodes: ``(B, N, key_dim)``.
         :param paths: ``(P, H)`` node indices within the owner's graph, −1 for none.
@@ -272,25 +276,137 @@ class AttentionPool(nn.Module):
         """
         b, n, _ = nodes.shape
         p, h = paths.shape
+        heads, dim = self.num_heads, self.head_dim
         mask = paths >= 0
-        flat = (owner[:, None] * n + paths.clamp_min(0)).reshape(-1)
         q = self._heads(self.q_proj(query))  # (B, heads, d)
-        scale = 1.0 / math.sqrt(self.head_dim)
+        scale = 1.0 / math.sqrt(dim)
         node_scores = (self._heads(self.k_proj(nodes)) * q.unsqueeze(1)).sum(-1) * scale  # (B, N, heads)
-        scores = node_scores.reshape(b * n, -1).index_select(0, flat).view(p, h, -1)
-        values = self._heads(self.v_proj(nodes)).reshape(b * n, -1).index_select(0, flat)
-        values = self._heads(values.view(p, h, -1))  # (P, H, heads, d)
+        node_values = self._heads(self.v_proj(nodes)).reshape(b * n, heads, dim)
         if positions is None:
-            weights = masked_softmax(scores, mask.unsqueeze(-1).expand_as(scores), dim=1)
-            return self._finish(weights, values, mask)
-        pos_keys = self._heads(positions[:h] @ self.k_proj.weight.T)  # (H, heads, d)
-        pos_scores = torch.einsum("thd,bhd->bth", pos_keys, q) * scale  # (B, H, heads)
-        weights = masked_softmax(
-            scores + pos_scores.index_select(0, owner), mask.unsqueeze(-1).expand_as(scores), dim=1
+            pos_scores = node_scores.new_zeros(b, h, heads)
+            pos_values = node_values.new_zeros(h, heads, dim)
+        else:
+            pos_keys = self._heads(positions[:h] @ self.k_proj.weight.T)  # (H, heads, d)
+            pos_scores = torch.einsum("thd,bhd->bth", pos_keys, q) * scale  # (B, H, heads)
+            pos_values = self._heads(positions[:h] @ self.v_proj.weight.T)  # (H, heads, d)
+        # one padding row: score −inf (weight exactly 0) and value 0 for the positions a path lacks
+        pad = b * n
+        node_scores = torch.cat(
+            [node_scores.reshape(b * n, heads), node_scores.new_full((1, heads), -math.inf)]
         )
-        # Σ_t w_t W_v(h_t + p_t) = Σ_t w_t W_v h_t + Σ_t w_t W_v p_t: the second term is one small product
-        pos_values = self._heads(positions[:h] @ self.v_proj.weight.T)  # (H, heads, d)
-        return self._finish(weights, values, mask, torch.einsum("pth,thd->phd", weights, pos_values))
+        node_values = torch.cat([node_values, node_values.new_zeros(1, heads, dim)])
+        # sort paths by their last node's position so that each chunk is only as wide as it needs
+        width = torch.where(mask, torch.arange(1, h + 1, device=paths.device), 0).amax(-1)  # (P,)
+        order = torch.argsort(width, stable=True)
+        widths = width[order]
+        nonempty = int((widths > 0).sum())
+        ctx = node_values.new_zeros(p, heads, dim)
+        if nonempty:
+            keep = order[p - nonempty :]
+            index = torch.where(mask, owner[:, None] * n + paths, pad)[keep]
+            # chunk bounds on the host: ``tolist`` once, not one sync per chunk
+            w_list = widths[p - nonempty :].tolist()
+            bounds = _chunks(w_list, _CHUNK_ELEMENTS // (heads * dim))
+            out = _PathAttention.apply(
+                node_scores, pos_scores, node_values, pos_values, index, owner[keep], bounds
+            )
+            ctx = ctx.index_copy(0, keep, out)
+        return self.out_proj(ctx.flatten(1)) * mask.any(-1, keepdim=True)
 
     def extra_repr(self) -> str:
         return f"embed_dim={self.embed_dim}, num_heads={self.num_heads}"
+
+
+#: elements (path positions × embed_dim) per chunk of :class:`_PathAttention`: ~2 MB of float32, so a
+#: chunk's temporaries stay in cache and are reused by the allocator instead of faulting in fresh pages.
+_CHUNK_ELEMENTS = 1 << 19
+
+
+def _chunks(widths: list[int], budget: int, step: int = 64) -> list[tuple[int, int, int]]:
+    """``(start, end, width)`` chunks of rows sorted by ascending ``widths``, each of at most ``budget``
+    positions (rows × the widest row's width) or a single row; grown ``step`` rows at a time."""
+    out, start, total = [], 0, len(widths)
+    while start < total:
+        end = start + 1
+        while end < total:
+            nxt = min(end + step, total)
+            if (nxt - start) * widths[nxt - 1] > budget:
+                break
+            end = nxt
+        out.append((start, end, max(1, widths[end - 1])))
+        start = end
+    return out
+
+
+class _PathAttention(torch.autograd.Function):
+    """Softmax-weighted sums along paths, chunk by chunk, recomputing instead of storing.
+
+    ``ctx[p] = Σ_t softmax_t(S[i_pt] + Ps[o_p, t]) · (V[i_pt] + Pv[t])`` with ``S`` (M, h) node scores,
+    ``Ps`` (B, H, h) position scores, ``V`` (M, h, d) node values, ``Pv`` (H, h, d) position values,
+    ``i`` (P, H) row indices (a padding row with score −inf where a path has no node) and ``o`` (P,)
+    owners. Backward regathers each chunk (cheaper on a CPU than keeping ``P × H × h × d`` values alive)
+    and accumulates the table gradients with ``index_add_``.
+    """
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx: Any,
+        scores: Tensor,
+        pos_scores: Tensor,
+        values: Tensor,
+        pos_values: Tensor,
+        index: Tensor,
+        owner: Tensor,
+        bounds: list[tuple[int, int, int]],
+    ) -> Tensor:
+        p, heads, dim = index.shape[0], values.shape[1], values.shape[2]
+        out = values.new_empty(p, heads, dim)
+        for start, end, width in bounds:
+            w, g = _PathAttention._chunk(
+                scores, pos_scores, values, pos_values, index, owner, start, end, width
+            )
+            torch.sum(w.unsqueeze(-1) * g, 1, out=out[start:end])
+        ctx.save_for_backward(scores, pos_scores, values, pos_values, index, owner)
+        ctx.bounds = bounds
+        return out
+
+    @staticmethod
+    def _chunk(
+        scores: Tensor,
+        pos_scores: Tensor,
+        values: Tensor,
+        pos_values: Tensor,
+        index: Tensor,
+        owner: Tensor,
+        start: int,
+        end: int,
+        width: int,
+    ) -> tuple[Tensor, Tensor]:
+        """Weights ``(c, width, h)`` and values ``(c, width, h, d)`` of rows ``start:end``."""
+        idx = index[start:end, :width]
+        c = idx.shape[0]
+        s = scores.index_select(0, idx.reshape(-1)).view(c, width, -1)
+        s = s + pos_scores[:, :width].index_select(0, owner[start:end])
+        g = values.index_select(0, idx.reshape(-1)).view(c, width, *values.shape[1:]) + pos_values[:width]
+        return torch.softmax(s, 1), g
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
+        scores, pos_scores, values, pos_values, index, owner = ctx.saved_tensors
+        g_scores, g_pos_scores = torch.zeros_like(scores), torch.zeros_like(pos_scores)
+        g_values, g_pos_values = torch.zeros_like(values), torch.zeros_like(pos_values)
+        heads, dim = values.shape[1], values.shape[2]
+        for start, end, width in ctx.bounds:
+            w, g = _PathAttention._chunk(
+                scores, pos_scores, values, pos_values, index, owner, start, end, width
+            )
+            go = grad[start:end].unsqueeze(1)  # (c, 1, h, d)
+            idx = index[start:end, :width].reshape(-1)
+            g_w = (g * go).sum(-1)  # (c, width, h)
+            src = w.unsqueeze(-1) * go  # gradient of each gathered value
+            g_values.index_add_(0, idx, src.view(-1, heads, dim))
+            g_pos_values[:width] += src.sum(0)
+            g_s = w * (g_w - (w * g_w).sum(1, keepdim=True))  # softmax backward
+            g_scores.index_add_(0, idx, g_s.view(-1, heads))
+            g_pos_scores[:, :width].index_add_(0, owner[start:end], g_s)
+        return g_scores, g_pos_scores, g_values, g_pos_values, None, None, None

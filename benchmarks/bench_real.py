@@ -1,0 +1,234 @@
+"""Model cost on real-sized lane graphs (issue 10): the first 32 targets of a prepared cache.
+
+The synthetic graphs of ``bench_model.py`` have 8 or 32 nodes; SUMO-town and nuScenes scenes have up to
+~90 in the extent, and route attention, traversal sampling and K-means all grow with that. This file
+builds its batch from a real cache instead and reports, per component, where a step's time goes.
+
+Run as a script (a table per stage; ``--json`` for machine-readable output)::
+
+    python benchmarks/bench_real.py --cache /tmp/spd/cache-val --samples 200 1000 --rounds 7
+
+or as pytest-benchmark tests (cache from ``PREDZOO_BENCH_CACHE``, skipped when unset)::
+
+    PREDZOO_BENCH_CACHE=<cache> python -m pytest benchmarks/bench_real.py --benchmark-enable -q
+
+Components are timed by wrapping the decoder's pieces (encoder, policy, traversal sampling, route
+context, trajectory MLP, K-means, loss) with wall-clock timers, so the script measures any checkout
+whose model has those pieces: point ``PYTHONPATH`` at another checkout's packages to time it side by
+side. Backward and the Adam step are timed as wholes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import torch
+
+BATCH = 32
+COMPONENTS = ("encoder", "policy", "sampling", "route", "trajectory", "kmeans", "loss")
+
+
+def load_batch(cache: str | Path, size: int = BATCH) -> Any:
+    """The first ``size`` targets of ``cache`` as one collated batch."""
+    from predzoo.data.batch import collate
+    from predzoo.data.dataset import CacheDataset
+
+    data = CacheDataset(cache)
+    return collate([data[i] for i in range(min(size, len(data)))])
+
+
+class Timers:
+    """Accumulates wall time per name; ``wrap`` replaces an attribute with a timed version of itself."""
+
+    def __init__(self) -> None:
+        self.total: dict[str, float] = defaultdict(float)
+        self._undo: list[tuple[Any, str, Any]] = []
+        self._depth = 0
+
+    def wrap(self, owner: Any, attr: str, name: str) -> None:
+        if not hasattr(owner, attr):
+            return
+        fn = getattr(owner, attr)
+
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.total[name] += time.perf_counter() - t0
+
+        self._undo.append(
+            (owner, attr, owner.__dict__.get(attr, _MISSING) if hasattr(owner, "__dict__") else _MISSING)
+        )
+        setattr(owner, attr, timed)
+
+    def restore(self) -> None:
+        for owner, attr, old in reversed(self._undo):
+            if old is _MISSING:
+                delattr(owner, attr)
+            else:
+                setattr(owner, attr, old)
+        self._undo.clear()
+
+    @contextmanager
+    def section(self, name: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        yield
+        self.total[name] += time.perf_counter() - t0
+
+
+_MISSING = object()
+
+
+def instrument(model: Any, timers: Timers) -> None:
+    """Wrap the model's components (whatever of them this checkout has) with ``timers``."""
+    import predzoo.model.decoding as decoding
+
+    dec = model.decoder
+    plugin = sys.modules[type(dec).__module__]
+    timers.wrap(model.encoder, "forward", "encoder")
+    if hasattr(dec, "policy"):
+        timers.wrap(dec.policy, "forward", "policy")
+    timers.wrap(plugin, "sample_traversals", "sampling")
+    timers.wrap(dec, "route_context", "route")
+    if hasattr(dec, "trajectory"):
+        timers.wrap(dec.trajectory, "tail_from", "trajectory")
+    timers.wrap(decoding, "batched_kmeans", "kmeans")
+    timers.wrap(dec, "loss", "loss")
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def measure(
+    batch: Any,
+    *,
+    samples: int,
+    stage: str,
+    rounds: int = 7,
+    warmup: int = 2,
+    device: str = "cpu",
+    seed: int = 0,
+) -> dict[str, float]:
+    """Median milliseconds per component of one training step (``stage`` = ``pretrain``/``finetune``)
+    or of inference (``stage`` = ``inference``; adds ``per_sample``)."""
+    from predzoo.model import Predictor
+
+    dev = torch.device(device)
+    torch.manual_seed(seed)
+    model = Predictor.from_presets("gat2", "pgp", num_samples=samples).to(dev)
+    batch = batch.to(dev)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+    runs: dict[str, list[float]] = defaultdict(list)
+    for r in range(warmup + rounds):
+        timers = Timers()
+        instrument(model, timers)
+        gen = torch.Generator().manual_seed(seed + r)
+        _sync(dev)
+        t0 = time.perf_counter()
+        if stage == "inference":
+            with timers.section("forward"):
+                model.predict(batch, generator=gen)
+                _sync(dev)
+        else:
+            model.train().set_stage(stage)
+            with timers.section("forward"):
+                pred = model(batch, generator=gen)
+                loss = model.loss(batch, pred)["total"]
+                _sync(dev)
+            with timers.section("backward"):
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                _sync(dev)
+            with timers.section("adam"):
+                opt.step()
+                _sync(dev)
+        timers.total["step"] = time.perf_counter() - t0
+        timers.restore()
+        if r >= warmup:
+            for name, value in timers.total.items():
+                runs[name].append(value * 1000)
+    out = {name: statistics.median(values) for name, values in runs.items()}
+    if stage == "inference":
+        out["per_sample"] = out["step"] / batch.size
+    if dev.type == "cuda":
+        out["peak_mb"] = torch.cuda.max_memory_allocated(dev) / 2**20
+    return out
+
+
+def _table(results: dict[str, dict[str, float]]) -> str:
+    names = ["step", "forward", *COMPONENTS, "backward", "adam", "per_sample"]
+    cols = list(results)
+    lines = ["| ms (median) | " + " | ".join(cols) + " |", "|---|" + "---:|" * len(cols)]
+    for name in names:
+        if any(name in r for r in results.values()):
+            cells = [f"{results[c][name]:.1f}" if name in results[c] else "–" for c in cols]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--cache", default=os.environ.get("PREDZOO_BENCH_CACHE"), required=False)
+    parser.add_argument("--samples", type=int, nargs="+", default=[200, 1000])
+    parser.add_argument("--stages", nargs="+", default=["finetune", "pretrain", "inference"])
+    parser.add_argument("--rounds", type=int, default=7)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    if not args.cache:
+        parser.error("--cache (or PREDZOO_BENCH_CACHE) is required")
+    torch.set_num_threads(args.threads)
+    batch = load_batch(args.cache)
+    results = {}
+    for stage in args.stages:
+        for s in args.samples if stage != "pretrain" else args.samples[:1]:
+            results[f"{stage} S={s}"] = measure(
+                batch, samples=s, stage=stage, rounds=args.rounds, device=args.device
+            )
+    if args.json:
+        print(json.dumps({"nodes": batch.max_nodes, "batch": batch.size, "results": results}))
+    else:
+        print(f"batch {batch.size}, {batch.max_nodes} padded nodes, {torch.get_num_threads()} threads")
+        print(_table(results))
+
+
+# --- pytest-benchmark entry points -----------------------------------------------------------------
+
+
+def _pytest_batch() -> Any:
+    import pytest
+
+    cache = os.environ.get("PREDZOO_BENCH_CACHE")
+    if not cache:
+        pytest.skip("set PREDZOO_BENCH_CACHE to a prepared cache (e.g. SUMO-town quick val)")
+    return load_batch(cache)
+
+
+def _bench(benchmark: Any, fn: Callable[[], Any]) -> None:
+    benchmark.pedantic(fn, rounds=7, warmup_rounds=2)
+
+
+def test_real_step(benchmark: Any) -> None:
+    """Fine-tuning step at 1000 samples on the first 32 targets of the cache, per component."""
+    batch = _pytest_batch()
+    result: dict[str, float] = {}
+    _bench(benchmark, lambda: result.update(measure(batch, samples=1000, stage="finetune", rounds=1)))
+    benchmark.extra_info.update(result)
+
+
+if __name__ == "__main__":
+    main()
