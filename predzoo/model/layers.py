@@ -344,8 +344,9 @@ class _PathAttention(torch.autograd.Function):
     ``ctx[p] = Σ_t softmax_t(S[i_pt] + Ps[o_p, t]) · (V[i_pt] + Pv[t])`` with ``S`` (M, h) node scores,
     ``Ps`` (B, H, h) position scores, ``V`` (M, h, d) node values, ``Pv`` (H, h, d) position values,
     ``i`` (P, H) row indices (a padding row with score −inf where a path has no node) and ``o`` (P,)
-    owners. Backward regathers each chunk (cheaper on a CPU than keeping ``P × H × h × d`` values alive)
-    and accumulates the table gradients with ``index_add_``.
+    owners. Forward keeps only the softmax weights; backward regathers each chunk's values (cheaper on a
+    CPU than keeping ``P × H × h × d`` of them alive) and accumulates the table gradients with
+    ``index_add_``.
     """
 
     @staticmethod
@@ -361,13 +362,16 @@ class _PathAttention(torch.autograd.Function):
     ) -> Tensor:
         p, heads, dim = index.shape[0], values.shape[1], values.shape[2]
         out = values.new_empty(p, heads, dim)
+        weights = []  # kept for backward: (c, width, h) per chunk, a quarter of the gathered values
         for start, end, width in bounds:
             w, g = _PathAttention._chunk(
                 scores, pos_scores, values, pos_values, index, owner, start, end, width
             )
             torch.sum(w.unsqueeze(-1) * g, 1, out=out[start:end])
-        ctx.save_for_backward(scores, pos_scores, values, pos_values, index, owner)
-        ctx.bounds = bounds
+            weights.append(w)
+        ctx.save_for_backward(values, pos_values, index, owner)
+        ctx.shapes = (scores.shape, pos_scores.shape)
+        ctx.bounds, ctx.weights = bounds, weights
         return out
 
     @staticmethod
@@ -392,16 +396,17 @@ class _PathAttention(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
-        scores, pos_scores, values, pos_values, index, owner = ctx.saved_tensors
-        g_scores, g_pos_scores = torch.zeros_like(scores), torch.zeros_like(pos_scores)
+        values, pos_values, index, owner = ctx.saved_tensors
+        (scores_shape, pos_scores_shape), weights = ctx.shapes, ctx.weights
+        g_scores = values.new_zeros(scores_shape)
+        g_pos_scores = values.new_zeros(pos_scores_shape)
         g_values, g_pos_values = torch.zeros_like(values), torch.zeros_like(pos_values)
         heads, dim = values.shape[1], values.shape[2]
-        for start, end, width in ctx.bounds:
-            w, g = _PathAttention._chunk(
-                scores, pos_scores, values, pos_values, index, owner, start, end, width
-            )
-            go = grad[start:end].unsqueeze(1)  # (c, 1, h, d)
+        for (start, end, width), w in zip(ctx.bounds, weights, strict=True):
+            c = end - start
             idx = index[start:end, :width].reshape(-1)
+            g = values.index_select(0, idx).view(c, width, heads, dim) + pos_values[:width]
+            go = grad[start:end].unsqueeze(1)  # (c, 1, h, d)
             g_w = (g * go).sum(-1)  # (c, width, h)
             src = w.unsqueeze(-1) * go  # gradient of each gathered value
             g_values.index_add_(0, idx, src.view(-1, heads, dim))
@@ -409,4 +414,5 @@ class _PathAttention(torch.autograd.Function):
             g_s = w * (g_w - (w * g_w).sum(1, keepdim=True))  # softmax backward
             g_scores.index_add_(0, idx, g_s.view(-1, heads))
             g_pos_scores[:, :width].index_add_(0, owner[start:end], g_s)
+        ctx.weights = None
         return g_scores, g_pos_scores, g_values, g_pos_values, None, None, None
