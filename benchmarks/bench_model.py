@@ -4,7 +4,8 @@ Run: ``python -m pytest benchmarks/bench_model.py --benchmark-enable -q`` (targe
 ≤ 300 ms; inference ≤ 5 ms per sample at batch 32). Setting: encoder ``gat2``, decoder ``pgp`` with the
 paper's 1000 traversal samples, horizon 15 and K = 10 modes, on :func:`predzoo.testing.random_batch_samples`
 scenes (8 lane nodes, 6 agents each). ``PREDZOO_BENCH_DEPTH`` deepens the synthetic lane tree
-(depth 5 → 32 nodes per scene) to see how the cost grows with the graph.
+(depth 5 → 32 nodes per scene) to see how the cost grows with the graph. Real SUMO-town and nuScenes
+graphs are larger (~90 nodes): ``bench_real.py`` times those, per component, from a prepared cache.
 """
 
 from __future__ import annotations

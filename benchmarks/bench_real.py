@@ -27,7 +27,7 @@ import statistics
 import sys
 import time
 from collections import defaultdict
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -218,16 +218,32 @@ def _pytest_batch() -> Any:
     return load_batch(cache)
 
 
-def _bench(benchmark: Any, fn: Callable[[], Any]) -> None:
-    benchmark.pedantic(fn, rounds=7, warmup_rounds=2)
+def _case(stage: str, samples: int) -> Any:
+    import pytest
+
+    return pytest.param(stage, samples, id=f"{stage}-S{samples}")
 
 
-def test_real_step(benchmark: Any) -> None:
-    """Fine-tuning step at 1000 samples on the first 32 targets of the cache, per component."""
+CASES = [_case(st, s) for st in ("finetune", "inference") for s in (200, 1000)] + [_case("pretrain", 200)]
+
+
+def _parametrize() -> Any:
+    import pytest
+
+    return pytest.mark.parametrize(("stage", "samples"), CASES)
+
+
+@_parametrize()
+def test_real_batch(benchmark: Any, stage: str, samples: int) -> None:
+    """One step (forward, backward, Adam; or inference) on the first 32 targets; components in extra_info."""
     batch = _pytest_batch()
     result: dict[str, float] = {}
-    _bench(benchmark, lambda: result.update(measure(batch, samples=1000, stage="finetune", rounds=1)))
-    benchmark.extra_info.update(result)
+    benchmark.pedantic(
+        lambda: result.update(measure(batch, samples=samples, stage=stage, rounds=1, warmup=0)),
+        rounds=5,
+        warmup_rounds=1,
+    )
+    benchmark.extra_info.update(result, nodes=batch.max_nodes, threads=torch.get_num_threads())
 
 
 if __name__ == "__main__":
