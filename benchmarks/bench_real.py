@@ -124,11 +124,11 @@ def measure(
 ) -> dict[str, float]:
     """Median milliseconds per component of one training step (``stage`` = ``pretrain``/``finetune``)
     or of inference (``stage`` = ``inference``; adds ``per_sample``)."""
-    from predzoo.model import Predictor
+    from predzoo.registry import build_predictor
 
     dev = torch.device(device)
     torch.manual_seed(seed)
-    model = Predictor.from_presets("gat2", "pgp", num_samples=samples).to(dev)
+    model = build_predictor("gat2", "pgp", train_samples=samples, eval_samples=samples).to(dev)
     batch = batch.to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     runs: dict[str, list[float]] = defaultdict(list)

@@ -16,9 +16,9 @@ from torch import Tensor
 
 import predzoo.model.layers as layers
 from predzoo.data.batch import collate
-from predzoo.model import Predictor
 from predzoo.model.layers import AttentionPool, sinusoidal_positions
 from predzoo.model.policy import sample_traversals
+from predzoo.registry import build_predictor
 from predzoo.testing import random_batch_samples
 
 TOL_OUT = {"atol": 1e-5, "rtol": 1e-5}
@@ -143,7 +143,7 @@ def test_traversals_of_real_batches(source, chunking, fixture_root):
         samples = [*random_batch_samples(0, 3, depth=3), *random_batch_samples(1, 2, num_agents=0, depth=1)]
     batch = collate(samples)
     torch.manual_seed(0)
-    model = Predictor.from_presets("gat2", "pgp", num_samples=60)
+    model = build_predictor("gat2", "pgp", train_samples=60, eval_samples=60)
     with torch.no_grad():
         enc = model.encoder(batch)
         policy = model.decoder.policy(enc)
