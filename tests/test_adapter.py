@@ -7,6 +7,7 @@ import json
 import math
 import shutil
 from collections import Counter
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -16,7 +17,7 @@ from predzoo.config import SceneConfig
 from predzoo.data import fixture as fx
 from predzoo.data.nuscenes_adapter import NuScenesAdapter, SkipSample, _ground_truth_traversal
 from predzoo.errors import DatarootError
-from predzoo.schema import END
+from predzoo.schema import END, SceneSample
 
 TOKENS = fx.fixture_tokens()
 TRAIN_SCENE = fx.SCENE_SPLITS["mini_train"]
@@ -207,16 +208,21 @@ def assert_one_out_edge_per_node(sample) -> None:
     assert {tuple(e) for e in gt[:-1].tolist()} == pairs & edges
 
 
-def test_every_fixture_sample_has_one_ground_truth_out_edge_per_node(adapter):
-    built = 0
-    for split in ("mini_train", "mini_val"):
+def built_samples(adapter: NuScenesAdapter, splits: tuple[str, ...]) -> Iterator[SceneSample]:
+    """Every sample of ``splits`` that the adapter builds (skipped targets left out)."""
+    for split in splits:
         for tok in adapter.split_tokens(split):
             try:
-                sample, _ = adapter.build(tok)
+                yield adapter.build(tok)[0]
             except SkipSample:
                 continue
-            assert_one_out_edge_per_node(sample)
-            built += 1
+
+
+def test_every_fixture_sample_has_one_ground_truth_out_edge_per_node(adapter):
+    built = 0
+    for sample in built_samples(adapter, ("mini_train", "mini_val")):
+        assert_one_out_edge_per_node(sample)
+        built += 1
     assert built > 100
 
 
@@ -232,15 +238,10 @@ def sumo_tiny(tmp_path_factory):
 def test_every_sumo_town_tiny_sample_has_one_ground_truth_out_edge_per_node(sumo_tiny):
     adapter = NuScenesAdapter(sumo_tiny, "v1.0-trainval")
     built = starts = 0
-    for split in ("train", "train_val", "val"):
-        for tok in adapter.split_tokens(split):
-            try:
-                sample, _ = adapter.build(tok)
-            except SkipSample:
-                continue
-            assert_one_out_edge_per_node(sample)
-            built += 1
-            starts += sample.gt_node_seq.size > 0 and sample.gt_node_seq[0] in sample.start_nodes
+    for sample in built_samples(adapter, ("train", "train_val", "val")):
+        assert_one_out_edge_per_node(sample)
+        built += 1
+        starts += sample.gt_node_seq.size > 0 and sample.gt_node_seq[0] in sample.start_nodes
     assert built > 50 and starts / built > 0.95
 
 
