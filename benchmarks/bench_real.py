@@ -21,6 +21,7 @@ side. Backward and the Adam step are timed as wholes.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import statistics
@@ -179,6 +180,21 @@ def _table(results: dict[str, dict[str, float]]) -> str:
     return "\n".join(lines)
 
 
+@contextlib.contextmanager
+def _route_attention(side: str) -> Iterator[None]:
+    """Swap ``AttentionPool.along_paths`` for the straightforward reference while ``side`` is that."""
+    from predzoo.model.layers import AttentionPool
+    from predzoo.testing import reference_along_paths
+
+    fast = AttentionPool.along_paths
+    if side == "reference":
+        AttentionPool.along_paths = lambda pool, *args: reference_along_paths(pool, *args)  # type: ignore[method-assign]
+    try:
+        yield
+    finally:
+        AttentionPool.along_paths = fast  # type: ignore[method-assign]
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--cache", default=os.environ.get("PREDZOO_BENCH_CACHE"), required=False)
@@ -188,6 +204,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--json", action="store_true")
+    parser.add_argument(
+        "--compare-reference",
+        action="store_true",
+        help="also time each case with the straightforward route attention "
+        "(predzoo.testing.reference_along_paths), interleaved round by round in this process",
+    )
     args = parser.parse_args(argv)
     if not args.cache:
         parser.error("--cache (or PREDZOO_BENCH_CACHE) is required")
@@ -196,9 +218,27 @@ def main(argv: list[str] | None = None) -> None:
     results = {}
     for stage in args.stages:
         for s in args.samples if stage != "pretrain" else args.samples[:1]:
-            results[f"{stage} S={s}"] = measure(
-                batch, samples=s, stage=stage, rounds=args.rounds, device=args.device
-            )
+            if not args.compare_reference:
+                results[f"{stage} S={s}"] = measure(
+                    batch, samples=s, stage=stage, rounds=args.rounds, device=args.device
+                )
+                continue
+            runs: dict[str, list[dict[str, float]]] = {"fast": [], "reference": []}
+            for r in range(args.rounds):  # interleaved, so both sides see the same machine load
+                for side in ("fast", "reference") if r % 2 == 0 else ("reference", "fast"):
+                    with _route_attention(side):
+                        runs[side].append(
+                            measure(
+                                batch,
+                                samples=s,
+                                stage=stage,
+                                rounds=1,
+                                warmup=int(r == 0),
+                                device=args.device,
+                            )
+                        )
+            for side, rows in runs.items():
+                results[f"{stage} S={s} {side}"] = {k: statistics.median(r[k] for r in rows) for k in rows[0]}
     if args.json:
         print(json.dumps({"nodes": batch.max_nodes, "batch": batch.size, "results": results}))
     else:

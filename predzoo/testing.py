@@ -1,4 +1,5 @@
-"""Synthetic but consistent scene samples, for plugin authors' tests and model benchmarks.
+"""Synthetic but consistent scene samples, for plugin authors' tests and model benchmarks, and the
+straightforward reference implementations that fast code is checked and timed against.
 
 They obey every invariant of :class:`~predzoo.schema.SceneSample` (``validate()`` passes) without
 needing a dataroot: a small lane tree ahead of the target, agents near it, a future along one branch.
@@ -6,9 +7,16 @@ needing a dataroot: a small lane tree ahead of the target, agents near it, a fut
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from predzoo.schema import END, SceneSample
+
+if TYPE_CHECKING:
+    from torch import Tensor
+
+    from predzoo.model.layers import AttentionPool
 
 
 def random_scene_sample(
@@ -121,3 +129,14 @@ def random_batch_samples(seed: int, size: int, **kwargs) -> list[SceneSample]:
 
 
 __all__ = ["random_batch_samples", "random_scene_sample"]
+
+
+def reference_along_paths(
+    pool: AttentionPool, query: Tensor, nodes: Tensor, paths: Tensor, owner: Tensor, positions: Tensor | None
+) -> Tensor:
+    """Route attention the straightforward way: per-path copies of the node encodings (+ position
+    code), then plain attention; what ``AttentionPool.along_paths`` computes without the copies."""
+    keys = nodes[owner[:, None], paths.clamp_min(0)]
+    if positions is not None:
+        keys = keys + positions[: paths.shape[1]]
+    return pool(query[owner], keys, paths >= 0)

@@ -19,20 +19,10 @@ from predzoo.data.batch import collate
 from predzoo.model.layers import AttentionPool, sinusoidal_positions
 from predzoo.model.policy import sample_traversals
 from predzoo.registry import build_predictor
-from predzoo.testing import random_batch_samples
+from predzoo.testing import random_batch_samples, reference_along_paths
 
 TOL_OUT = {"atol": 1e-5, "rtol": 1e-5}
 TOL_GRAD = {"atol": 1e-4, "rtol": 1e-4}
-
-
-def reference_along_paths(
-    pool: AttentionPool, query: Tensor, nodes: Tensor, paths: Tensor, owner: Tensor, positions: Tensor | None
-) -> Tensor:
-    """Per-path copies of the node encodings (+ position code), then plain attention: the reference."""
-    keys = nodes[owner[:, None], paths.clamp_min(0)]
-    if positions is not None:
-        keys = keys + positions[: paths.shape[1]]
-    return pool(query[owner], keys, paths >= 0)
 
 
 def _grads(fn, tensors: list[Tensor], pool: AttentionPool, weight: Tensor) -> tuple[Tensor, list[Tensor]]:
