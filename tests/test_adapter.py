@@ -14,7 +14,8 @@ from nuscenes.prediction import PredictHelper
 
 from predzoo.config import SceneConfig
 from predzoo.data import fixture as fx
-from predzoo.data.nuscenes_adapter import NuScenesAdapter, SkipSample, _ground_truth_traversal
+from predzoo.data.nuscenes_adapter import NuScenesAdapter, SkipSample
+from predzoo.data.scene import ground_truth_traversal as _ground_truth_traversal
 from predzoo.errors import DatarootError
 from predzoo.schema import END
 

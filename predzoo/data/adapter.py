@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections import Counter
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, ClassVar
 
+from predzoo.config import SceneConfig
 from predzoo.model.base import Configurable, NoConfig
 from predzoo.schema import SceneSample
 
@@ -13,26 +15,65 @@ from predzoo.schema import SceneSample
 class DatasetAdapter(Configurable):
     """Turns a dataroot into agent-centric :class:`~predzoo.schema.SceneSample` records.
 
-    A subclass declares ``name`` (its registry key, e.g. ``nuscenes``) and optionally ``Config`` (a frozen
-    dataclass of its options), and implements :meth:`samples`. :meth:`recognizes` lets predzoo pick an
-    adapter for a dataroot the user points at.
+    A subclass declares ``name`` (its registry key, e.g. ``av2``), optionally ``Config`` (a frozen
+    dataclass of its options) and ``splits``, and implements :meth:`split_tokens` and :meth:`build`, which
+    ``predzoo data prepare`` calls (in forked workers, one token at a time). :meth:`default_scene` gives
+    the dataset's own time base (frequency, history, horizon): the cache, the model's output length and
+    the metrics follow it. :meth:`recognizes` lets predzoo pick an adapter for a dataroot.
     """
 
     Config: ClassVar[type] = NoConfig
+    #: the split names :meth:`split_tokens` accepts; ``predzoo run`` uses ``train``, ``train_val``, ``val``.
+    splits: ClassVar[tuple[str, ...]] = ()
 
-    def __init__(self, dataroot: str | Path, config: Any = None) -> None:
+    def __init__(self, dataroot: str | Path, config: Any = None, scene: SceneConfig | None = None) -> None:
         self.dataroot = Path(dataroot)
         self.config = self.make_config(config)
+        self.scene = scene or self.default_scene()
 
     @classmethod
     def kind(cls) -> str:
         return "dataset"
 
     @classmethod
+    def default_scene(cls) -> SceneConfig:
+        """The scene config of this dataset's benchmark (nuScenes': 2 Hz, 2 s of history, 12 points)."""
+        return SceneConfig()
+
+    @classmethod
     def recognizes(cls, dataroot: str | Path) -> bool:
         """Whether ``dataroot`` looks like this adapter's format (cheap: a few ``stat`` calls)."""
         return False
 
+    def split_tokens(self, split: str) -> list[str]:
+        """The targets of ``split`` in a stable order; an unknown or empty split raises ``DatarootError``."""
+        raise NotImplementedError(f"{type(self).__name__}.split_tokens")
+
+    def build(self, token: str) -> tuple[SceneSample, Counter]:
+        """The sample of ``token`` and notes to count; ``SkipSample`` (one line) for a target that cannot be used."""
+        raise NotImplementedError(f"{type(self).__name__}.build")
+
+    def preload(self, tokens: Sequence[str]) -> None:
+        """Load what ``tokens`` share (maps) before workers fork, so they share it; nothing by default."""
+
+    def release_tables(self) -> None:
+        """Free what :meth:`build` no longer needs before workers fork; nothing by default."""
+
+    def eval_maps(self) -> Any:
+        """Scoring geometry for the off-road metric (an :class:`~predzoo.evaluation.maps.EvalMaps`), or None."""
+        return None
+
+    def benchmark_metrics(self) -> Any:
+        """An accumulator (``update(prediction, batch)``, ``compute() -> dict``) of the dataset's own
+        benchmark metrics, reported beside predzoo's; None when it has none."""
+        return None
+
     def samples(self, split: str) -> Iterator[SceneSample]:
-        """The samples of ``split`` (e.g. ``train``, ``train_val``, ``val``), in a stable order."""
-        raise NotImplementedError(f"{type(self).__name__}.samples")
+        """The usable samples of ``split``, in a stable order (skipped targets left out)."""
+        from predzoo.data.scene import SkipSample
+
+        for token in self.split_tokens(split):
+            try:
+                yield self.build(token)[0]
+            except SkipSample:
+                continue

@@ -62,6 +62,25 @@ def _motion_gaps(
     return np.where(own != MOTION_OK, own, np.where(np.isfinite(accel), MOTION_OK, inherited)).astype(np.int8)
 
 
+def motion_states(
+    xy: np.ndarray, yaw: np.ndarray, time: np.ndarray, prev: np.ndarray, max_time_diff: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Speed, acceleration, yaw rate and ``motion_gap`` of M states by ``PredictHelper``'s definitions.
+
+    ``prev`` is each state's previous state of the same track (−1: none). Used for nuScenes annotations
+    and for Argoverse 2 track states alike, so both datasets' motion features mean the same.
+    """
+    has_prev = prev >= 0
+    p = np.where(has_prev, prev, 0)
+    dt = np.where(has_prev, time - time[p], np.inf)
+    ok = has_prev & (dt <= max_time_diff)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        speed = np.where(ok, np.linalg.norm(xy - xy[p], axis=1) / dt, np.nan)
+        yaw_rate = np.where(ok, angle_diff_array(yaw, yaw[p]) / dt, np.nan)
+        accel = np.where(ok, (speed - speed[p]) / dt, np.nan)
+    return speed, accel, yaw_rate, _motion_gaps(has_prev, ok, p, speed, accel, yaw_rate)
+
+
 @dataclass
 class AnnotationIndex:
     """Flat per-annotation arrays (M rows) and the lookups preparation needs."""
@@ -115,15 +134,7 @@ class AnnotationIndex:
         )
         yaw = quaternion_yaw_array(quat) if m else np.zeros(0)
 
-        has_prev = prev >= 0
-        p = np.where(has_prev, prev, 0)
-        dt = np.where(has_prev, time - time[p], np.inf)
-        ok = has_prev & (dt <= max_time_diff)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            speed = np.where(ok, np.linalg.norm(xy - xy[p], axis=1) / dt, np.nan)
-            yaw_rate = np.where(ok, angle_diff_array(yaw, yaw[p]) / dt, np.nan)
-            accel = np.where(ok, (speed - speed[p]) / dt, np.nan)
-        motion_gap = _motion_gaps(has_prev, ok, p, speed, accel, yaw_rate)
+        speed, accel, yaw_rate, motion_gap = motion_states(xy, yaw, time, prev, max_time_diff)
 
         keys = np.array([f"{a['instance_token']}_{a['sample_token']}" for a in anns], dtype=np.bytes_)
         key_order = np.argsort(keys, kind="stable")

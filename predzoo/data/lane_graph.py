@@ -1,8 +1,9 @@
 """The per-map lane graph: every lane cut into nodes once, so that a sample only crops and transforms.
 
 Built once per map from the devkit's ``NuScenesMap`` (arcline discretisation, connectivity, stop lines,
-crosswalks). Each lane and lane connector is resampled at uniform spacing ≤ ``pose_spacing`` along its
-arc length and split into the fewest equal nodes of at most ``node_max_poses`` poses. Successor edges
+crosswalks), or from any dataset's centerlines through :meth:`MapLaneGraph.from_centerlines` (Argoverse
+2). Each lane and lane connector is resampled at uniform spacing ≤ ``pose_spacing`` along its arc length
+and split into the fewest equal nodes of at most ``node_max_poses`` poses. Successor edges
 follow the lane and its ``connectivity``; proximal edges join nodes with a pair of poses closer than
 ``proximal_dist`` whose yaws differ by less than ``proximal_yaw`` and that are not successors either way.
 Flags come from vectorised shapely 2 predicates, neighbours from a KD-tree: no per-pose Python loop.
@@ -11,6 +12,7 @@ Flags come from vectorised shapely 2 predicates, neighbours from a KD-tree: no p
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,6 +23,15 @@ from scipy.spatial import cKDTree
 
 from predzoo.config import SceneConfig
 from predzoo.geometry import polygon_union, wrap_angle
+
+
+def centerline_poses(xy: np.ndarray) -> np.ndarray:
+    """``(P, 3)`` poses x, y, yaw of a centerline given as ``(P, 2)`` points: each point takes the heading of
+    the segment it starts, the last one that of the segment it ends (for maps without stored headings)."""
+    xy = np.asarray(xy, np.float64)[:, :2]
+    seg = np.diff(xy, axis=0)
+    yaw = np.arctan2(seg[:, 1], seg[:, 0]) if len(seg) else np.zeros(1)
+    return np.concatenate([xy, np.concatenate([yaw, yaw[-1:]])[: len(xy), None]], axis=1)
 
 
 def resample_polyline(poses: np.ndarray, spacing: float) -> np.ndarray:
@@ -66,7 +77,37 @@ class MapLaneGraph:
     def build(cls, nusc_map: NuScenesMap, config: SceneConfig) -> MapLaneGraph:
         """Discretise, split, connect and flag every lane and lane connector of ``nusc_map``."""
         records = list(nusc_map.lane) + list(nusc_map.lane_connector)
-        lane_tokens = [r["token"] for r in records if nusc_map.arcline_path_3.get(r["token"])]
+        lanes = {
+            r["token"]: np.asarray(discretize_lane(nusc_map.arcline_path_3[r["token"]], config.pose_spacing))
+            for r in records
+            if nusc_map.arcline_path_3.get(r["token"])
+        }
+        successors = {t: nusc_map.connectivity.get(t, {}).get("outgoing", []) for t in lanes}
+        flags = [
+            [nusc_map.extract_polygon(r["polygon_token"]) for r in getattr(nusc_map, layer)]
+            for layer in ("stop_line", "ped_crossing")
+        ]
+        return cls.from_centerlines(nusc_map.map_name, lanes, successors, flags[0], flags[1], config)
+
+    @classmethod
+    def from_centerlines(
+        cls,
+        map_name: str,
+        lanes: Mapping[str, np.ndarray],
+        successors: Mapping[str, Sequence[str]],
+        stop_lines: Sequence[shapely.Geometry],
+        crosswalks: Sequence[shapely.Geometry],
+        config: SceneConfig,
+    ) -> MapLaneGraph:
+        """The graph of any map given as centerlines: the one rule every dataset's lanes go through.
+
+        :param lanes: lane id → ``(P, 3)`` centerline poses x, y, yaw (:func:`centerline_poses` makes them
+            from points), in the order nodes are numbered.
+        :param successors: lane id → the ids of the lanes it leads into; ids not in ``lanes`` are ignored
+            (the caller decides whether that is worth a note).
+        :param stop_lines: polygons that set the on-stop-line flag; ``crosswalks`` the on-crosswalk flag.
+        """
+        lane_tokens = list(lanes)
         lane_index = {t: i for i, t in enumerate(lane_tokens)}
 
         chunks: list[np.ndarray] = []
@@ -74,8 +115,7 @@ class MapLaneGraph:
         first_node: list[int] = []
         last_node: list[int] = []
         for li, token in enumerate(lane_tokens):
-            raw = np.asarray(discretize_lane(nusc_map.arcline_path_3[token], config.pose_spacing), np.float64)
-            poses = resample_polyline(raw, config.pose_spacing)
+            poses = resample_polyline(np.asarray(lanes[token], np.float64), config.pose_spacing)
             pieces = math.ceil(poses.shape[0] / config.node_max_poses)
             first_node.append(len(chunks))
             for piece in np.array_split(poses, pieces):
@@ -94,8 +134,7 @@ class MapLaneGraph:
         same_lane = np.flatnonzero(lane_arr[:-1] == lane_arr[1:]) if n > 1 else np.zeros(0, np.int64)
         succ = [np.stack([same_lane, same_lane + 1], axis=1)]
         for li, token in enumerate(lane_tokens):
-            outgoing = nusc_map.connectivity.get(token, {}).get("outgoing", [])
-            targets = [first_node[lane_index[o]] for o in outgoing if o in lane_index]
+            targets = [first_node[lane_index[o]] for o in successors.get(token, ()) if o in lane_index]
             if targets:
                 succ.append(np.array([[last_node[li], t] for t in targets], np.int64))
         succ_edges = np.unique(np.concatenate(succ).reshape(-1, 2), axis=0)
@@ -103,16 +142,15 @@ class MapLaneGraph:
         prox_edges = _proximal_edges(xyyaw, node_of_pose, succ_edges, n, config)
 
         flags = np.zeros((xyyaw.shape[0], 2))
-        for col, layer in ((0, "stop_line"), (1, "ped_crossing")):
-            polys = [nusc_map.extract_polygon(r["polygon_token"]) for r in getattr(nusc_map, layer)]
-            if polys:
+        for col, polys in ((0, stop_lines), (1, crosswalks)):
+            if len(polys):
                 flags[:, col] = shapely.contains_xy(polygon_union(polys), xyyaw[:, 0], xyyaw[:, 1])
 
         mins = np.minimum.reduceat(xyyaw[:, :2], offsets[:-1], axis=0) if n else np.zeros((0, 2))
         maxs = np.maximum.reduceat(xyyaw[:, :2], offsets[:-1], axis=0) if n else np.zeros((0, 2))
         boxes = shapely.box(mins[:, 0], mins[:, 1], maxs[:, 0], maxs[:, 1])
         return cls(
-            map_name=nusc_map.map_name,
+            map_name=map_name,
             poses=np.concatenate([xyyaw, flags], axis=1),
             offsets=offsets,
             lane_of_node=lane_arr,
