@@ -52,14 +52,35 @@ def load_checkpoint(path: str | Path, run: RunConfig | None = None) -> dict[str,
     return ckpt
 
 
+#: the decoders' default output length (6 s at 2 Hz); a run stores ``future_steps`` only when it differs,
+#: so nuScenes runs and their checkpoints keep the run config they had.
+DEFAULT_FUTURE_STEPS = 12
+
+
+def with_cache_horizon(run: RunConfig, cache_future_steps: int) -> RunConfig:
+    """``run`` with ``future_steps`` set from the training cache's scene config where it is unset."""
+    if run.future_steps or cache_future_steps == DEFAULT_FUTURE_STEPS:
+        return run
+    return dataclasses.replace(run, future_steps=cache_future_steps)
+
+
 def build_model(run: RunConfig) -> Predictor:
     """The run's model, its parameters initialised from the run's seed."""
     options = dict(run.decoder_options)
-    counts = {"train_samples": run.train_samples, "eval_samples": run.eval_samples}
+    counts = {
+        "train_samples": run.train_samples,
+        "eval_samples": run.eval_samples,
+        "future_steps": run.future_steps,
+    }
     if any(counts.values()):
         presets = load_presets()
         plugin = presets.decoder(run.decoder).plugin if run.decoder in presets.decoders else run.decoder
         fields = {f.name for f in dataclasses.fields(get_decoder_cls(plugin).Config)}
+        if run.future_steps and "future_steps" not in fields:
+            raise PredzooError(
+                f"decoder '{plugin}' has no future_steps option: it cannot predict this dataset's "
+                f"{run.future_steps} future points"
+            )
         for name, value in counts.items():
             if value and name in fields:
                 options.setdefault(name, value)

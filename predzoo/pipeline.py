@@ -12,9 +12,10 @@ import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from predzoo.config import SceneConfig
-from predzoo.data.cache import prepare, read_manifest
+from predzoo.data.cache import NUSCENES, default_scene, open_adapter, prepare, read_manifest
 
 SUMO_VERSION = "v1.0-trainval"
 #: the splits a run uses: train on ``train``, select on ``train_val``, report on ``val``
@@ -27,17 +28,27 @@ def data_home() -> Path:
 
 @dataclass(frozen=True)
 class DataSource:
-    """A dataroot, its table version and its split names."""
+    """A dataroot, its table version, its split names and its dataset (``nuscenes`` or a plugin's name)."""
 
     dataroot: Path
     version: str
     train: str = TRAIN_SPLIT
     select: str = SELECT_SPLIT
     test: str = TEST_SPLIT
+    dataset: str = NUSCENES
 
     @property
     def key(self) -> str:
-        return hashlib.sha256(f"{self.dataroot.resolve()}|{self.version}".encode()).hexdigest()[:10]
+        text = f"{self.dataroot.resolve()}|{self.version}"
+        if self.dataset != NUSCENES:
+            text += f"|{self.dataset}"
+        return hashlib.sha256(text.encode()).hexdigest()[:10]
+
+    def adapter(self, config: SceneConfig | None = None) -> Any:
+        """The dataset plugin's adapter on this dataroot (None for nuScenes, read by the devkit)."""
+        if self.dataset == NUSCENES:
+            return None
+        return open_adapter(self.dataroot, self.version, config or default_scene(self.dataset), self.dataset)
 
 
 def sumo_town(
@@ -63,12 +74,19 @@ def prepared(
     workers: int = 2,
     progress: Callable[[int, int], None] | None = None,
 ) -> Path:
-    """The cache folder of ``split``, prepared (or finished) if needed."""
-    config = config or SceneConfig()
+    """The cache folder of ``split``, prepared (or finished) if needed, with the dataset's scene config."""
+    config = config or default_scene(source.dataset)
     out = cache_dir(source, split, config)
     manifest = read_manifest(out) if out.exists() else None
     if not (manifest and manifest.get("complete")):
         prepare(
-            source.dataroot, source.version, split, out, config=config, workers=workers, progress=progress
+            source.dataroot,
+            source.version,
+            split,
+            out,
+            config=config,
+            workers=workers,
+            progress=progress,
+            dataset=source.dataset,
         )
     return out

@@ -35,6 +35,24 @@ def check_sumo_preset(name: str) -> str:
     return check_choice("SUMO-town preset", name, PRESETS)
 
 
+def check_dataset(name: str) -> str:
+    """``nuscenes`` (the devkit's format, SUMO-town's too) or a registered dataset plugin (``av2``)."""
+    from predzoo.registry import list_datasets
+
+    return check_choice("dataset", name, {"nuscenes", *list_datasets()})
+
+
+def check_split(dataset: str, split: str) -> str:
+    """A split the dataset's adapter knows (the prediction-challenge splits for nuScenes)."""
+    if dataset == "nuscenes":
+        from predzoo.data.nuscenes_adapter import SPLITS
+
+        return check_choice("nuScenes split", split, SPLITS)
+    from predzoo.registry import get_dataset_cls
+
+    return check_choice(f"{dataset} split", split, get_dataset_cls(dataset).splits)
+
+
 def check_model(encoder: str, decoder: str, registry: str | None = None) -> None:
     """The encoder preset and the decoder (a preset of ``registry.toml`` or a decoder plugin) exist."""
     from predzoo.registry import list_decoders, load_presets
@@ -76,6 +94,8 @@ def check_training_args(args: argparse.Namespace) -> None:
     """The names and counts of ``run``, ``train`` and ``leaderboard``, before anything is written."""
     check_budget(args.budget)
     check_device(args.device)
+    if hasattr(args, "dataset"):
+        check_dataset(args.dataset)
     if getattr(args, "dataroot", None) is None and hasattr(args, "preset"):
         check_sumo_preset(args.preset)
     for flag in ("seeds", "jobs", "batch_size", "num_samples", "train_samples", "eval_samples"):

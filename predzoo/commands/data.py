@@ -18,7 +18,6 @@ from rich.progress import (
 from rich.table import Table
 
 from predzoo.config import SceneConfig
-from predzoo.data.nuscenes_adapter import SPLITS
 
 console = Console()
 
@@ -29,9 +28,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     data.set_defaults(func=lambda args: data.print_help() or 2)
 
     prep = dsub.add_parser("prepare", help="build the sample cache of one split (one pass, resumable)")
-    prep.add_argument("--dataroot", required=True, type=Path, help="nuScenes-format dataroot")
-    prep.add_argument("--version", default="v1.0-trainval", help="table folder under the dataroot")
-    prep.add_argument("--split", required=True, choices=SPLITS, help="prediction-challenge split")
+    prep.add_argument("--dataroot", required=True, type=Path, help="the dataset's dataroot")
+    prep.add_argument(
+        "--dataset", default="nuscenes", help="nuscenes (default, SUMO-town too) or a dataset plugin: av2"
+    )
+    prep.add_argument("--version", default="v1.0-trainval", help="nuScenes table folder under the dataroot")
+    prep.add_argument(
+        "--split", required=True, help="nuScenes: a prediction-challenge split; av2: train, train_val, val"
+    )
     prep.add_argument("--out", required=True, type=Path, help="cache folder")
     prep.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     prep.add_argument("--shard-size", type=int, default=2048, help="samples per shard file")
@@ -71,11 +75,14 @@ def synth_progress(bar: Progress, task: int):
 
 
 def run_prepare(args: argparse.Namespace) -> int:
-    from predzoo.data.cache import prepare
+    from predzoo.commands.checks import check_dataset, check_split
+    from predzoo.data.cache import default_scene, prepare
 
-    config = SceneConfig()
+    check_dataset(args.dataset)
+    check_split(args.dataset, args.split)
+    config = default_scene(args.dataset)
     if args.config:
-        config = SceneConfig.from_dict(json.loads(args.config.read_text()))
+        config = SceneConfig.from_dict({**config.to_dict(), **json.loads(args.config.read_text())})
     with progress_bar() as bar:
         task = bar.add_task(f"prepare {args.split}", total=None)
         summary = prepare(
@@ -88,11 +95,13 @@ def run_prepare(args: argparse.Namespace) -> int:
             shard_size=args.shard_size,
             limit=args.limit,
             progress=lambda done, total: bar.update(task, completed=done, total=total),
+            dataset=args.dataset,
         )
     table = Table(title=f"cache {summary.out}", show_header=False)
     table.add_row("samples written", f"{summary.written:,}")
     for reason, count in sorted(summary.skipped.items()):
-        table.add_row(f"skipped: {reason}", f"{count:,}")
+        example = summary.skip_examples.get(reason)
+        table.add_row(f"skipped: {reason}", f"{count:,}" + (f" (first: {example})" if example else ""))
     for label, text in describe_notes(summary.notes):
         table.add_row(label, text)
     table.add_row("shards built / reused", f"{summary.shards_built} / {summary.shards_reused}")

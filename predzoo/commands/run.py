@@ -62,7 +62,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     run = sub.add_parser("run", help="train and evaluate one combination end to end (SUMO-town by default)")
     _common(run)
     run.add_argument(
-        "--dataroot", type=Path, default=None, help="nuScenes-format dataroot (default: SUMO-town)"
+        "--dataroot", type=Path, default=None, help="the dataset's dataroot (default: SUMO-town)"
+    )
+    run.add_argument(
+        "--dataset",
+        default="nuscenes",
+        help="nuscenes (the devkit's format; SUMO-town's) or a dataset plugin: av2",
     )
     run.add_argument("--version", default="v1.0-trainval")
     run.add_argument(
@@ -190,6 +195,10 @@ def run_command(args: argparse.Namespace) -> int:
 
     check_training_args(args)
     check_model(args.encoder, args.decoder)
+    if args.dataroot is None and args.dataset != "nuscenes":
+        raise PredzooError(
+            f"--dataset {args.dataset} needs --dataroot (SUMO-town is written in nuScenes format)"
+        )
     if args.dataroot is not None and not args.dataroot.is_dir():
         what = "is not a folder" if args.dataroot.exists() else "does not exist"
         raise PredzooError(f"--dataroot {args.dataroot} {what}")
@@ -203,7 +212,7 @@ def run_command(args: argparse.Namespace) -> int:
             names = args.splits.split(",")
             if len(names) != 3:
                 raise PredzooError(f"--splits needs three comma-separated split names, got {args.splits!r}")
-            source = pipeline.DataSource(args.dataroot, args.version, *names)
+            source = pipeline.DataSource(args.dataroot, args.version, *names, dataset=args.dataset)
         caches = {}
         for split in (source.train, source.select, source.test):
             task = bar.add_task(f"cache {split}", total=None)
@@ -248,8 +257,13 @@ def run_command(args: argparse.Namespace) -> int:
     rows = {f"{args.encoder} + {args.decoder}": results}
     if baseline is not None:
         rows["constant velocity"] = [baseline]
-    table = format_table(rows, TABLE_METRICS)
-    console.print(table_to_rich(rows, TABLE_METRICS, title=f"{source.test} split of {source.dataroot}"))
+    columns = TABLE_METRICS
+    if args.dataset != "nuscenes":
+        from predzoo.registry import get_dataset_cls
+
+        columns = get_dataset_cls(args.dataset).table_metrics or TABLE_METRICS
+    table = format_table(rows, columns)
+    console.print(table_to_rich(rows, columns, title=f"{source.test} split of {source.dataroot}"))
     summary_dir = run_dirs[0] if len(run_dirs) == 1 else args.out
     (summary_dir / "metrics.md").write_text(table + "\n")
     if len(results) > 1:

@@ -25,6 +25,8 @@ class DatasetAdapter(Configurable):
     Config: ClassVar[type] = NoConfig
     #: the split names :meth:`split_tokens` accepts; ``predzoo run`` uses ``train``, ``train_val``, ``val``.
     splits: ClassVar[tuple[str, ...]] = ()
+    #: the metrics ``predzoo run`` prints for this dataset (None: the nuScenes leaderboard's columns).
+    table_metrics: ClassVar[tuple[str, ...] | None] = None
 
     def __init__(self, dataroot: str | Path, config: Any = None, scene: SceneConfig | None = None) -> None:
         self.dataroot = Path(dataroot)

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from predzoo.config import SceneConfig
+from predzoo.data.adapter import DatasetAdapter
 from predzoo.data.nuscenes_adapter import NuScenesAdapter, SkipSample
 from predzoo.data.shards import file_digest, write_shard
 from predzoo.errors import CacheError
@@ -30,7 +31,9 @@ MANIFEST = "manifest.json"
 CHUNK = 32  # tokens per worker task: small enough for a smooth progress bar
 
 #: the adapter a forked worker uses (set in the parent just before the pool starts)
-_WORKER_ADAPTER: NuScenesAdapter | None = None
+_WORKER_ADAPTER: NuScenesAdapter | DatasetAdapter | None = None
+#: the dataset of a nuScenes-format dataroot (the devkit's; SUMO-town is written in it)
+NUSCENES = "nuscenes"
 
 
 @dataclass
@@ -40,6 +43,8 @@ class PrepareSummary:
     out: Path
     written: int = 0
     skipped: Counter = field(default_factory=Counter)
+    #: the first skipped target of each reason, as the adapter names what is wrong with it
+    skip_examples: dict[str, str] = field(default_factory=dict)
     notes: Counter = field(default_factory=Counter)
     shards_built: int = 0
     shards_reused: int = 0
@@ -62,7 +67,7 @@ def _build_chunk(tokens: Sequence[str]) -> list[tuple[SceneSample | None, str, d
             sample.validate()
             out.append((sample, "", dict(notes)))
         except SkipSample as skip:
-            out.append((None, skip.reason, {}))
+            out.append((None, skip.reason, {"skip_detail": skip.detail or str(skip)}))
         except ValueError as exc:  # validate() found a non-finite or inconsistent field
             out.append((None, "invalid", {"invalid_detail": str(exc)}))
     return out
@@ -88,6 +93,26 @@ def _write_manifest(out: Path, manifest: dict) -> None:
     os.replace(tmp, out / MANIFEST)
 
 
+def default_scene(dataset: str = NUSCENES) -> SceneConfig:
+    """The scene config a dataset's caches default to (its frequency, history and horizon)."""
+    if dataset == NUSCENES:
+        return SceneConfig()
+    from predzoo.registry import get_dataset_cls
+
+    return get_dataset_cls(dataset).default_scene()
+
+
+def open_adapter(
+    dataroot: str | Path, version: str, config: SceneConfig, dataset: str = NUSCENES
+) -> NuScenesAdapter | DatasetAdapter:
+    """The adapter of ``dataset`` on ``dataroot`` (nuScenes through the devkit, others from the registry)."""
+    if dataset == NUSCENES:
+        return NuScenesAdapter(dataroot, version, config)
+    from predzoo.registry import get_dataset_cls
+
+    return get_dataset_cls(dataset)(dataroot, scene=config)
+
+
 def prepare(
     dataroot: str | Path,
     version: str,
@@ -98,21 +123,23 @@ def prepare(
     shard_size: int = 2048,
     limit: int | None = None,
     progress: Callable[[int, int], None] | None = None,
-    adapter: NuScenesAdapter | None = None,
+    adapter: NuScenesAdapter | DatasetAdapter | None = None,
+    dataset: str = NUSCENES,
 ) -> PrepareSummary:
     """Build (or finish) the cache of ``split`` under ``out``; see the module docstring.
 
     ``progress(done, total)`` is called as targets are processed; ``limit`` keeps the first targets
-    only (for smoke tests); ``adapter`` reuses an already loaded dataroot.
+    only (for smoke tests); ``adapter`` reuses an already loaded dataroot; ``dataset`` names a registered
+    dataset plugin (``av2``) whose own scene config is the default.
     """
     global _WORKER_ADAPTER
     t0 = time.perf_counter()
-    config = config or SceneConfig()
+    config = config or default_scene(dataset)
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     owns_adapter = adapter is None
-    adapter = adapter or NuScenesAdapter(dataroot, version, config)
+    adapter = adapter or open_adapter(dataroot, version, config, dataset)
     tokens = adapter.split_tokens(split)
+    out.mkdir(parents=True, exist_ok=True)
     if limit is not None:
         tokens = tokens[:limit]
     key = {
@@ -123,6 +150,8 @@ def prepare(
         "tokens_digest": _tokens_digest(tokens),
         "shard_size": shard_size,
     }
+    if dataset != NUSCENES:  # nuScenes caches keep their key (no rebuild)
+        key["dataset"] = dataset
     manifest = read_manifest(out)
     if manifest is None or manifest.get("key") != key:
         for old in out.glob("shard-*.bin"):
@@ -155,8 +184,7 @@ def prepare(
     if progress:
         progress(done, total)
     if todo:
-        for map_name in adapter.maps_of([t for i in todo for t in shards[i]]):
-            adapter.lane_graph(map_name)  # build before forking so every worker shares it
+        adapter.preload([t for i in todo for t in shards[i]])  # before forking, so every worker shares it
         if workers > 1 and owns_adapter:
             adapter.release_tables()  # the index holds what samples need; forked workers stay small
         _WORKER_ADAPTER = adapter
@@ -184,12 +212,18 @@ def _count(summary: PrepareSummary, entry: dict) -> None:
     summary.written += entry["samples"]
     summary.bytes += entry["bytes"]
     summary.skipped.update(entry["skipped"])
+    for reason, detail in entry.get("skip_examples", {}).items():
+        summary.skip_examples.setdefault(reason, detail)
     summary.notes.update(entry["notes"])
 
 
 def _finish_shard(path: Path, results: list[tuple[SceneSample | None, str, dict]]) -> dict:
     samples = [s for s, _, _ in results if s is not None]
     skipped = Counter(reason for s, reason, _ in results if s is None)
+    examples: dict[str, str] = {}
+    for s, reason, n in results:
+        if s is None and "skip_detail" in n:
+            examples.setdefault(reason, n["skip_detail"])
     notes: Counter = Counter()
     for _, _, n in results:
         notes.update({k: v for k, v in n.items() if isinstance(v, int)})
@@ -199,6 +233,7 @@ def _finish_shard(path: Path, results: list[tuple[SceneSample | None, str, dict]
         "bytes": size,
         "digest": digest,
         "skipped": dict(skipped),
+        "skip_examples": examples,
         "notes": dict(notes),
     }
 

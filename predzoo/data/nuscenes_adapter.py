@@ -94,6 +94,11 @@ class NuScenesAdapter:
         found = {self.index.map_of_sample(t.rpartition("_")[2]) for t in tokens}
         return sorted(m for m in found if m)
 
+    def preload(self, tokens: list[str]) -> None:
+        """Build the lane graphs of the maps ``tokens`` lie on (before workers fork, so they share them)."""
+        for map_name in self.maps_of(tokens):
+            self.lane_graph(map_name)
+
     def release_tables(self) -> None:
         """Drop the devkit's tables (the index holds all that samples need) to free their memory."""
         self.nusc = None

@@ -39,15 +39,23 @@ def evaluate_run(
     model.to(device)
     dataset = CacheDataset(test_cache)
     loader = make_loader(dataset, batch_size)
-    maps = EvalMaps(source.dataroot, dataset.config)
-    acc, base = MetricAccumulator(maps=maps), MetricAccumulator(maps=maps)
+    adapter = source.adapter(dataset.config)
+    maps = (adapter and adapter.eval_maps()) or EvalMaps(source.dataroot, dataset.config)
+    hz = dataset.config.frequency_hz
+    acc, base = MetricAccumulator(maps=maps, frequency_hz=hz), MetricAccumulator(maps=maps, frequency_hz=hz)
+    # the dataset's own benchmark metrics (AV2: minFDE_6, brier-minFDE_6, …), computed by its package
+    bench = [adapter.benchmark_metrics(), adapter.benchmark_metrics()] if adapter else [None, None]
     plots = run_dir / "plots"
     plots.mkdir(exist_ok=True)
     seed = ckpt["run"]["seed"]
     done = 0
     for i, (batch, pred) in enumerate(predictions(model, loader, seed=seed, device=device)):
+        cv = constant_velocity(batch, dt=1.0 / hz)
         acc.update(pred, batch)
-        base.update(constant_velocity(batch), batch)
+        base.update(cv, batch)
+        for accumulator, p in zip(bench, (pred, cv), strict=True):
+            if accumulator is not None:
+                accumulator.update(p, batch)
         if i == 0:
             for j in range(min(PLOTS, batch.size)):
                 plot_sample(
@@ -60,6 +68,9 @@ def evaluate_run(
         if progress:
             progress(done, len(dataset))
     metrics, baseline = acc.compute(), base.compute()
+    for accumulator, out in zip(bench, (metrics, baseline), strict=True):
+        if accumulator is not None:
+            out.update(accumulator.compute())
     (run_dir / "metrics.json").write_text(
         json.dumps(
             {

@@ -48,6 +48,10 @@ class RunConfig:
     #: so decoders without these options ignore them.
     train_samples: int = 0
     eval_samples: int = 0
+    #: future points the decoder outputs (0: the decoder's default, 12 = 6 s at 2 Hz). ``train`` sets it
+    #: from the training cache when that cache's horizon differs (AV2: 60 points at 10 Hz), so the model's
+    #: output length always comes from the dataset's scene config, and a checkpoint rebuilds with it.
+    future_steps: int = 0
     #: decoder preset overrides, checked against the decoder's Config (an unknown key is an error).
     decoder_options: dict[str, Any] = field(default_factory=dict)
     #: the first N training / validation samples only (0 = all): for smoke tests and tiny leaderboards.

@@ -26,7 +26,7 @@ from torch import nn
 from torch.utils.data import DistributedSampler
 
 from predzoo import __version__
-from predzoo.checkpoints import BEST, LAST, build_model, load_checkpoint, save_atomic
+from predzoo.checkpoints import BEST, LAST, build_model, load_checkpoint, save_atomic, with_cache_horizon
 from predzoo.data.batch import Batch
 from predzoo.data.dataset import CacheDataset, make_loader
 from predzoo.errors import PredzooError
@@ -115,6 +115,7 @@ def train(
         out.mkdir(parents=True, exist_ok=True)
 
     train_set = CacheDataset(train_cache, flip_prob=run.flip_prob, seed=run.seed)
+    run = with_cache_horizon(run, train_set.config.future_steps)
     val_set = CacheDataset(val_cache)
     train_idx = range(len(train_set)) if not run.train_limit else range(min(run.train_limit, len(train_set)))
     val_idx = range(len(val_set)) if not run.val_limit else range(min(run.val_limit, len(val_set)))

@@ -115,6 +115,16 @@ class AV2Adapter(DatasetAdapter):
     name = "av2"
     Config = AV2Config
     splits: ClassVar[tuple[str, ...]] = tuple(SPLIT_FOLDERS)
+    table_metrics: ClassVar[tuple[str, ...] | None] = (
+        "minADE_1",
+        "minFDE_1",
+        "minADE_6",
+        "minFDE_6",
+        "MissRate_2_6",
+        "brier-minFDE_6",
+        "minADE_10",
+        "OffRoadRate",
+    )
 
     def __init__(self, dataroot: str | Path, config: Any = None, scene: SceneConfig | None = None) -> None:
         require_av2()
@@ -148,6 +158,18 @@ class AV2Adapter(DatasetAdapter):
     def recognizes(cls, dataroot: str | Path) -> bool:
         root = Path(dataroot)
         return any(next(root.glob(f"{f}/*/scenario_*.parquet"), None) for f in ("train", "val", "test"))
+
+    def eval_maps(self) -> Any:
+        """Off-road and lane metrics against each scenario's own map (drivable areas, lanes)."""
+        from predzoo_plugins.datasets.av2.evaluation import AV2EvalMaps
+
+        return AV2EvalMaps(self.dataroot, self.scene, sorted(set(SPLIT_FOLDERS.values())))
+
+    def benchmark_metrics(self) -> Any:
+        """minADE/minFDE/MissRate_2/brier-minFDE at K = 1 and 6, by ``av2``'s own functions."""
+        from predzoo_plugins.datasets.av2.evaluation import AV2Metrics
+
+        return AV2Metrics()
 
     # -- splits ----------------------------------------------------------------------------------------
     def split_tokens(self, split: str) -> list[str]:
