@@ -1,0 +1,252 @@
+"""The Argoverse 2 dataset plugin on a known-geometry fixture written through ``av2``'s own serializer.
+
+Hand-computed expectations (fixture: plugins/datasets/av2/fixture.py; the focal vehicle at (0, −8) on
+lane 1, heading north; the extent [−50, 50] × [−20, 80] m about it keeps global y ≥ −28):
+
+* lane 1 (40 m: 41 poses in 3 nodes of 14, 14, 13) keeps 2, 14, 13 poses; lane 2 (31: 16, 15); the turn
+  (its 10-point centerline is 23.5 m: 25 poses, 13 + 12); lane 4 (16, 15); lane 5 like lane 1.
+  Nodes: 0–2 lane 1, 3–4 lane 2, 5–6 lane 3, 7–8 lane 4, 9–11 lane 5.
+* successors: along each lane, 2 → 3 and 2 → 5 (lane 1 into lanes 2 and 3), 6 → 7 (the turn into lane 4).
+* proximal: lane 1 and its left neighbour lane 5, 3.5 m apart, wherever their poses are within 4 m
+  (node ranges one pose apart): (0, 9) (0, 10) (1, 9) (1, 10) (1, 11) (2, 10) (2, 11); lane 2's and the
+  turn's first poses at the junction (3, 5); lane 5's end beside both (3, 11) (5, 11).
+* the crosswalk (17.5 < y < 21.5) covers lane 2's poses at y = 18…21 (poses 47–50); no stop lines.
+* the traversal: lane 1's last node, both halves of the turn, lane 4's first node.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("av2")
+
+from predzoo_plugins.datasets.av2 import AV2Adapter
+from predzoo_plugins.datasets.av2.evaluation import AV2Metrics, av2_scores
+from predzoo_plugins.datasets.av2.fixture import write_av2_fixture, write_scenario
+
+from predzoo.data.scene import SkipSample
+from predzoo.errors import DatarootError, PredzooError
+from predzoo.model.types import Prediction
+
+BAD = {
+    "bad-nomap": ("no_map", "holds no log_map_archive_*.json"),
+    "bad-nofocal": ("no_focal_track", "focal track 'absent' is not among its 5 tracks"),
+    "bad-short": ("short_focal_track", "has 80 of 110 steps (8.0 s of 11 s)"),
+    "bad-type": ("unknown_object_type", "'hovercraft' is not a valid ObjectType"),
+}
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    variants = {
+        "bad-nomap": "no_map",
+        "bad-nofocal": "no_focal",
+        "bad-short": "short_focal",
+        "bad-type": "unknown_type",
+        "bad-succ": "missing_successor",
+    }
+    return write_av2_fixture(tmp_path_factory.mktemp("av2"), variants)
+
+
+@pytest.fixture(scope="module")
+def adapter(root):
+    return AV2Adapter(root)
+
+
+@pytest.fixture(scope="module")
+def sample(adapter):
+    s, notes = adapter.build("val/fixture-val-0")
+    s.validate()
+    return s, notes
+
+
+def test_registered_with_its_own_time_base():
+    from predzoo.registry import get_dataset_cls, list_datasets
+
+    assert "av2" in list_datasets()
+    scene = get_dataset_cls("av2").default_scene()
+    assert (scene.frequency_hz, scene.past_steps, scene.future_steps) == (10.0, 50, 60)
+
+
+def test_splits_hold_out_train_val_from_train(adapter, root):
+    assert AV2Adapter.recognizes(root)
+    assert adapter.split_tokens("train_val") == ["train/fixture-train-0"]
+    assert adapter.split_tokens("train") == ["train/fixture-train-1", "train/fixture-train-2"]
+    assert "val/fixture-val-1" in adapter.split_tokens("val")
+
+
+def test_lane_nodes_edges_and_flags_match_the_hand_computed_graph(sample):
+    s, _ = sample
+    assert s.node_lengths.tolist() == [2, 14, 13, 16, 15, 13, 12, 16, 15, 2, 14, 13]
+    assert s.succ_edges.tolist() == [
+        [0, 1],
+        [1, 2],
+        [2, 3],
+        [2, 5],
+        [3, 4],
+        [5, 6],
+        [6, 7],
+        [7, 8],
+        [9, 10],
+        [10, 11],
+    ]
+    prox = {tuple(e) for e in s.prox_edges.tolist()}
+    half = {(0, 9), (0, 10), (1, 9), (1, 10), (1, 11), (2, 10), (2, 11), (3, 5), (3, 11), (5, 11)}
+    assert prox == half | {(v, u) for u, v in half}
+    assert np.flatnonzero(s.node_poses[:, 4]).tolist() == [47, 48, 49, 50]
+    assert not s.node_poses[:, 3].any()  # AV2 maps have no stop lines
+    # lane 1's poses run north along x = 0 from the target (at the origin) back to y = −20
+    lane1 = s.node_poses[: 2 + 14 + 13]
+    np.testing.assert_allclose(lane1[:, 0], 0.0, atol=1e-4)
+    np.testing.assert_allclose(lane1[:, 1], np.arange(-20, 9), atol=1e-4)
+    np.testing.assert_allclose(lane1[:, 2], math.pi / 2, atol=1e-5)
+
+
+def test_traversal_takes_the_turn(sample):
+    s, _ = sample
+    assert s.start_nodes.tolist() == [2]
+    assert s.gt_node_seq.tolist() == [2, 5, 6, 7]
+    assert s.gt_edges.tolist() == [[2, 5], [5, 6], [6, 7], [7, -1]]
+
+
+def test_agents_and_motion_states(sample):
+    s, notes = sample
+    assert s.target_hist.shape == (50, 5) and s.target_future.shape == (60, 2)
+    # by track id (av2's loader groups by it): the cyclist fragment, the pedestrian, the scored vehicle;
+    # the static cone is left out
+    assert s.agent_hist.shape == (3, 50, 6)
+    assert s.agent_hist[:, -1, 5].tolist() == [0.0, 1.0, 0.0]
+    assert s.agent_hist_mask.sum(axis=1).tolist() == [10, 50, 50]
+    np.testing.assert_allclose(s.target_hist[-1], [0, 0, 6.0, 0, 0], atol=1e-4)  # 6 m/s, straight
+    np.testing.assert_allclose(s.target_future[-1], [19.4 - 0.0, 23.0], atol=0.1)  # 4.4 m into lane 4
+    assert notes["target_motion_filled_track_start"] == 2  # speed at step 0, acceleration at 0 and 1
+
+
+@pytest.mark.parametrize("name", sorted(BAD))
+def test_bad_scenarios_are_skipped_with_one_line(adapter, name):
+    reason, text = BAD[name]
+    with pytest.raises(SkipSample) as info:
+        adapter.build(f"val/{name}")
+    assert info.value.reason == reason
+    assert text in str(info.value) and "\n" not in str(info.value)
+
+
+def test_a_missing_successor_drops_the_edge_and_is_noted(adapter):
+    s, notes = adapter.build("val/bad-succ")
+    assert notes["missing_successor"] == 1
+    assert s.gt_node_seq.tolist() == [2, 5, 6, 7]
+
+
+def test_empty_and_unknown_splits_are_one_line(tmp_path):
+    (tmp_path / "val").mkdir()
+    with pytest.raises(DatarootError, match="AV2 split 'val' is empty"):
+        AV2Adapter(tmp_path).split_tokens("val")
+    with pytest.raises(DatarootError, match="unknown AV2 split 'test'"):
+        AV2Adapter(tmp_path).split_tokens("test")
+
+
+def test_prepare_keeps_the_good_scenarios_and_names_the_bad(root, tmp_path):
+    from predzoo.data.cache import prepare
+    from predzoo.data.dataset import CacheDataset
+
+    summary = prepare(root, "", "val", tmp_path / "c", dataset="av2")
+    assert summary.written == 3  # two fixture scenarios and the one with a missing successor
+    assert dict(summary.skipped) == {r: 1 for r, _ in BAD.values()}
+    assert "hovercraft" in summary.skip_examples["unknown_object_type"]
+    ds = CacheDataset(tmp_path / "c")
+    assert ds.config.future_steps == 60 and len(ds) == 3
+
+
+def test_metrics_equal_av2s_own_functions():
+    from av2.datasets.motion_forecasting.eval import metrics as m
+
+    rng = np.random.default_rng(0)
+    future = np.cumsum(rng.normal(size=(60, 2)), axis=0)
+    traj = future[None] + rng.normal(scale=[[[3.0]]] * np.arange(1, 11)[:, None, None], size=(10, 60, 2))
+    probs = np.sort(rng.dirichlet(np.ones(10)))[::-1].copy()
+    got = av2_scores(traj, probs, future)
+    top, p = traj[:6], probs[:6] / probs[:6].sum()
+    fde = np.linalg.norm(top[:, -1] - future[-1], axis=-1)
+    assert got["minFDE_6"] == pytest.approx(fde.min())
+    assert got["minADE_6"] == pytest.approx(np.linalg.norm(top - future, axis=-1).mean(-1).min())
+    assert got["MissRate_2_6"] == float((fde > 2.0).all())
+    assert got["brier-minFDE_6"] == pytest.approx(fde.min() + (1 - p[fde.argmin()]) ** 2)
+    assert got["brier-minFDE_6"] == pytest.approx(m.compute_brier_fde(top, future, p).min())
+    assert got["minFDE_1"] == pytest.approx(fde[0]) and got["brier-minFDE_1"] == pytest.approx(fde[0])
+    acc = AV2Metrics()
+    batch = type("B", (), {"target_future": torch.tensor(future)[None]})()
+    acc.update(Prediction(traj=torch.tensor(traj)[None], probs=torch.tensor(probs)[None]), batch)
+    assert acc.compute() == pytest.approx(got)
+
+
+def test_dataset_names_are_checked_up_front(tmp_path, capsys):
+    from predzoo.cli import main
+
+    assert (
+        main(
+            [
+                "data",
+                "prepare",
+                "--dataset",
+                "av3",
+                "--dataroot",
+                str(tmp_path),
+                "--split",
+                "val",
+                "--out",
+                str(tmp_path / "c"),
+            ]
+        )
+        == 1
+    )
+    err = capsys.readouterr().err
+    assert "unknown dataset 'av3' (known: av2, nuscenes); did you mean 'av2'?" in err
+    assert not (tmp_path / "c").exists()
+    with pytest.raises(PredzooError, match="unknown av2 split 'tset'"):
+        from predzoo.commands.checks import check_split
+
+        check_split("av2", "tset")
+
+
+@pytest.mark.slow
+def test_run_on_the_fixture_end_to_end(root, tmp_path, monkeypatch):
+    from predzoo.cli import main
+
+    monkeypatch.setenv("PREDZOO_HOME", str(tmp_path / "home"))
+    out = tmp_path / "runs"
+    args = [
+        "run",
+        "--dataset",
+        "av2",
+        "--dataroot",
+        str(root),
+        "--budget",
+        "tiny",
+        "--out",
+        str(out),
+        "--workers",
+        "1",
+    ]
+    assert main(args) == 0
+    metrics = json.loads((out / "gat2-pgp-seed0" / "metrics.json").read_text())
+    for name in ("minADE_6", "minFDE_6", "MissRate_2_6", "brier-minFDE_6", "OffRoadRate"):
+        assert name in metrics["metrics"] and name in metrics["constant_velocity"]
+    assert metrics["run"]["future_steps"] == 60
+    assert metrics["samples"] == 3
+
+
+def test_scenario_writer_round_trips_through_av2(tmp_path):
+    from av2.datasets.motion_forecasting.scenario_serialization import load_argoverse_scenario_parquet
+    from av2.map.map_api import ArgoverseStaticMap
+
+    folder = write_scenario(tmp_path, "val", "one")
+    scenario = load_argoverse_scenario_parquet(folder / "scenario_one.parquet")
+    assert scenario.focal_track_id == "focal" and len(scenario.tracks) == 5
+    static_map = ArgoverseStaticMap.from_json(folder / "log_map_archive_one.json")
+    assert sorted(static_map.vector_lane_segments) == [1, 2, 3, 4, 5]
+    assert static_map.vector_lane_segments[1].successors == [2, 3]
