@@ -5,8 +5,8 @@
 nuScenes on a GPU (appendix A.5-A.6: Adam at 1e-4, batch 32, 100 pre-training + 100 fine-tuning epochs,
 200 trajectory samples in training; 1000 at evaluation, as the reference).
 
-The short budgets choose their own learning rate, by a sweep on SUMO-town quick
-(``benchmarks/RESULTS.md``, "Learning rate of the short budgets"): 1e-4 learns too little in 12 epochs.
+The short budgets choose their own learning rate (1e-3, the reference's); the sweep behind that choice on
+SUMO-town quick is in ``benchmarks/RESULTS.md`` ("Learning rate of the quick budget").
 """
 
 from __future__ import annotations
