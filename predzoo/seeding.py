@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 import numpy as np
 import torch
 
@@ -13,3 +16,30 @@ def step_generator(seed: int, epoch: int, step: int, rank: int = 0) -> torch.Gen
     """The generator of one forward pass; a pure function of its arguments."""
     mixed = np.random.SeedSequence([seed, epoch, step, rank]).generate_state(1, np.uint64)[0]
     return torch.Generator().manual_seed(int(mixed) & ((1 << 63) - 1))
+
+
+@contextmanager
+def deterministic_kernels(device: str | torch.device = "cpu") -> Iterator[None]:
+    """Within: torch's deterministic CPU kernels (the previous setting is restored after).
+
+    Why: the backward of advanced indexing (``h[idx]``, used throughout the encoder and the decoders)
+    is ``index_put_(..., accumulate=True)``, which on the CPU, with more than one thread and at least
+    32,768 elements, adds into the gradient with *atomic* float adds from every thread
+    (``aten/src/ATen/native/cpu/IndexKernel.cpp``): the order of the additions, and so the low bits of
+    the gradient, depend on how the threads are scheduled, i.e. on the load of the machine. Two copies
+    of one run side by side then drift apart after a few hundred steps. Deterministic mode takes the
+    serial loop instead (and is faster there: the atomic adds contend for a few cache lines). CUDA
+    keeps its own setting: its deterministic kernels are slower and need ``CUBLAS_WORKSPACE_CONFIG``.
+    """
+    if torch.device(device).type != "cpu":
+        yield
+        return
+    before = (
+        torch.are_deterministic_algorithms_enabled(),
+        torch.is_deterministic_algorithms_warn_only_enabled(),
+    )
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(before[0], warn_only=before[1])

@@ -17,6 +17,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from rich.console import Console
 
@@ -34,7 +35,7 @@ from predzoo.leaderboard import (
     run_leaderboard,
     write_report,
 )
-from predzoo.leaderboard.findings import DOES_NOT_HOLD, HOLDS, NOT_MEASURED
+from predzoo.leaderboard.findings import CONTRADICTED, HOLDS, INCONCLUSIVE, NOT_MEASURED
 from predzoo.leaderboard.plan import (
     COMPARISON_TABLE,
     DIVERSITY_METRICS,
@@ -105,11 +106,10 @@ UNKNOWN = LeaderboardRow(table="decoder_ablation", encoder="gat2", decoder="nosu
 
 @pytest.fixture(scope="module")
 def env(tmp_path_factory):
-    """Caches under a private PREDZOO_HOME, one thread per worker (reproducible), built-in plugins only."""
+    """Caches under a private PREDZOO_HOME, built-in plugins only (workers use --cpus-per-run threads: 1)."""
     home = tmp_path_factory.mktemp("home")
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("PREDZOO_HOME", str(home))
-        mp.setenv("OMP_NUM_THREADS", "1")
         mp.setenv("PREDZOO_DISABLE_PLUGIN_AUTOLOAD", "1")
         yield home
 
@@ -257,12 +257,11 @@ def test_a_failing_combination_is_reported_with_its_error_and_the_others_finish(
 
 
 def expected_findings(out: Path) -> dict[str, str]:
-    """What the findings must say, from the runs' metrics.json alone."""
-    pgp, lv = run_metrics(out, "gat2-pgp"), run_metrics(out, "gat2-lv_only")
+    """What the findings must say: one seed per row, so no comparison may decide (training noise unmeasured)."""
     return {
         # traversal-conditioned: pgp; others measured: lv_only (the broken MTP failed)
-        "offroad": HOLDS if pgp["OffRoadRate"] < lv["OffRoadRate"] else DOES_NOT_HOLD,
-        "lanes": HOLDS if pgp["lanes_10"] > lv["lanes_10"] else DOES_NOT_HOLD,
+        "offroad": INCONCLUSIVE,
+        "lanes": INCONCLUSIVE,
         "speed": NOT_MEASURED,  # no traversal_only row
         "encoder": NOT_MEASURED,  # no suc_prox, suc_prox_attn rows
     }
@@ -277,35 +276,61 @@ def test_findings_say_what_the_numbers_say(full):
         assert f"**{f['status']}** — {f['claim']}" in section
 
 
-def test_findings_holds_does_not_hold_and_not_measured():
-    def res(**values):
-        return [dict(values)]
+def test_findings_holds_contradicted_inconclusive_and_not_measured():
+    rng = np.random.default_rng(0)
+    tokens = np.array([f"t{i}" for i in range(400)])
+    spread = rng.normal(0, 1, 400)  # per-target difficulty, shared by every model (cancels when paired)
+
+    def res(seeds=3, noise=0.01, **means):
+        """Seeds of one combination: per-target values = mean + difficulty + small seed noise."""
+        out, per = [], []
+        for _ in range(seeds):
+            vals = {k: v + spread + rng.normal(0, noise, 400) for k, v in means.items()}
+            out.append({k: float(x.mean()) for k, x in vals.items()})
+            per.append((tokens, vals))
+        return out, per
+
+    def judge(spec, plugins=None):
+        made = {c: res(**kw) for c, kw in spec.items()}
+        results = {c: m for c, (m, _) in made.items()}
+        targets = {c: p for c, (_, p) in made.items()}
+        return {f.id: f for f in findings(results, plugins, targets)}
 
     good = {
-        ("gat2", "pgp"): res(OffRoadRate=0.03, lanes_10=1.4, var_speed_10=4.0),
-        ("gat2", "traversal_only"): res(OffRoadRate=0.04, var_speed_10=2.3),
-        ("gat2", "lv_only"): res(OffRoadRate=0.05, lanes_10=1.2),
-        ("gat2", "mtp"): res(OffRoadRate=0.08),
-        ("suc", "pgp"): res(minADE_10=1.03),
-        ("suc_prox", "pgp"): res(minADE_10=1.01),
-        ("suc_prox_attn", "pgp"): res(minADE_10=1.00),
+        ("gat2", "pgp"): dict(OffRoadRate=0.03, lanes_10=1.4, var_speed_10=4.0),
+        ("gat2", "traversal_only"): dict(OffRoadRate=0.04, var_speed_10=2.3),
+        ("gat2", "lv_only"): dict(OffRoadRate=0.05, lanes_10=1.2),
+        ("gat2", "mtp"): dict(OffRoadRate=0.08),
+        ("suc", "pgp"): dict(minADE_10=1.03),
+        ("suc_prox", "pgp"): dict(minADE_10=1.01),
+        ("suc_prox_attn", "pgp"): dict(minADE_10=1.00),
     }
-    assert {f.id: f.status for f in findings(good)} == dict.fromkeys(
+    found = judge(good)
+    assert {k: f.status for k, f in found.items()} == dict.fromkeys(
         ("offroad", "lanes", "speed", "encoder"), HOLDS
     )
+    est, lo, hi = found["lanes"].intervals["gat2+pgp − gat2+lv_only"]
+    assert lo < 0.2 < hi and est == pytest.approx(0.2, abs=0.01)
+    assert "400 paired targets" in found["lanes"].detail
     bad = {
         **good,
-        ("gat2", "traversal_only"): res(OffRoadRate=0.06, var_speed_10=5.0),  # above lv_only's 0.05
-        ("gat2", "lv_only"): res(OffRoadRate=0.05, lanes_10=1.4),  # a tie does not hold
-        ("suc_prox_attn", "pgp"): res(minADE_10=1.02),  # attention makes it worse
+        ("gat2", "traversal_only"): dict(OffRoadRate=0.06, var_speed_10=5.0),  # above lv_only's 0.05
+        ("gat2", "lv_only"): dict(OffRoadRate=0.05, lanes_10=1.6),
+        ("suc_prox_attn", "pgp"): dict(minADE_10=1.02),  # attention makes it worse
     }
-    assert {f.id: f.status for f in findings(bad)} == dict.fromkeys(
-        ("offroad", "lanes", "speed", "encoder"), DOES_NOT_HOLD
+    assert {k: f.status for k, f in judge(bad).items()} == dict.fromkeys(
+        ("offroad", "lanes", "speed", "encoder"), CONTRADICTED
     )
+    tie = {**good, ("gat2", "lv_only"): dict(OffRoadRate=0.05, lanes_10=1.4)}
+    assert judge(tie)["lanes"].status == INCONCLUSIVE
     assert all(f.status == NOT_MEASURED for f in findings({}))
+    # one seed a row: the interval covers the targets only; nothing is decided however far apart
+    one = {c: res(seeds=1, **kw) for c, kw in good.items()}
+    found = findings({c: m for c, (m, _) in one.items()}, None, {c: p for c, (_, p) in one.items()})
+    assert {f.status for f in found} == {INCONCLUSIVE}
     # decoders are recognised by plugin: a preset "trav" of traversal_only counts as traversal-conditioned
-    renamed = {("gat2", "trav"): res(OffRoadRate=0.01), ("gat2", "mtp"): res(OffRoadRate=0.02)}
-    (offroad,) = [f for f in findings(renamed, {"trav": "traversal_only"}) if f.id == "offroad"]
+    renamed = {("gat2", "trav"): dict(OffRoadRate=0.01), ("gat2", "mtp"): dict(OffRoadRate=0.02)}
+    offroad = judge(renamed, {"trav": "traversal_only"})["offroad"]
     assert offroad.status == HOLDS and "gat2+trav" in offroad.detail
 
 

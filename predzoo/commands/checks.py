@@ -92,3 +92,31 @@ def check_training_args(args: argparse.Namespace) -> None:
         from predzoo.training.config import OPTIMIZERS
 
         check_choice("optimizer", optimizer, OPTIMIZERS)
+
+
+#: ``predzoo leaderboard --executor`` choices
+EXECUTORS = ("process", "ray")
+
+
+def check_leaderboard_args(args: argparse.Namespace) -> None:
+    """The executor, its Ray cluster and the shard of ``leaderboard``, before any simulation or training.
+
+    An unreachable ``--ray-address`` is found by opening a TCP connection (3 s), not by ``ray.init``,
+    which retries for minutes; ``--shard auto`` outside a SLURM array job names the variables it needs.
+    """
+    from predzoo.leaderboard.plan import parse_shard
+
+    check_choice("executor", args.executor, EXECUTORS)
+    check_at_least("--cpus-per-run", args.cpus_per_run)
+    if args.gpus_per_run < 0:
+        raise PredzooError(f"--gpus-per-run must be at least 0, got {args.gpus_per_run}")
+    if args.executor == "ray":
+        from predzoo.leaderboard.ray_executor import check_reachable, import_ray
+
+        import_ray()
+        if args.ray_address:
+            check_reachable(args.ray_address)
+    elif args.ray_address or args.gpus_per_run:
+        flag = "--ray-address" if args.ray_address else "--gpus-per-run"
+        raise PredzooError(f"{flag} needs --executor ray (the process pool uses --device)")
+    parse_shard(args.shard)

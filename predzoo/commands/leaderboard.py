@@ -15,6 +15,8 @@ Examples::
     predzoo leaderboard --tables encoder,decoder --seeds 3 --jobs 2
     predzoo leaderboard --shard 1/4 --out lb-1           # on four machines, then:
     predzoo leaderboard --merge lb-1 lb-2 lb-3 lb-4 --out leaderboard
+    predzoo leaderboard --shard auto --out lb-$SLURM_ARRAY_TASK_ID   # in an sbatch --array job
+    predzoo leaderboard --executor ray --ray-address head:6379 --cpus-per-run 2 --seeds 3
     # the paper's setting: real nuScenes (prediction-challenge splits) and a GPU
     predzoo leaderboard --dataroot /data/nuscenes --version v1.0-trainval --budget paper --device cuda --seeds 3
 """
@@ -28,7 +30,7 @@ from typing import Any
 from rich.console import Console
 from rich.markdown import Markdown
 
-from predzoo.commands.checks import check_training_args
+from predzoo.commands.checks import check_leaderboard_args, check_training_args
 from predzoo.commands.data import progress_bar
 from predzoo.commands.run import add_sample_flags, sample_counts
 from predzoo.errors import PredzooError
@@ -61,8 +63,38 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--seeds", type=int, default=1, help="seeds per combination; tables show mean ± std")
     p.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
-    p.add_argument("--jobs", type=int, default=1, help="runs trained at once, each in its own process")
-    p.add_argument("--shard", default="1/1", help="run only shard i of n (i/n) of the runs; see --merge")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=None,
+        help="runs trained at once, each in its own process (default 1; with Ray: as many as the cluster holds)",
+    )
+    p.add_argument(
+        "--cpus-per-run",
+        type=int,
+        default=1,
+        help="torch threads of each run (and the CPUs a Ray task reserves); fixed, so --jobs never "
+        "changes a result (default 1)",
+    )
+    p.add_argument(
+        "--executor",
+        default="process",
+        help="where runs train: process (a process pool on this machine) or ray (Ray tasks; pip install "
+        "'predzoo[ray]')",
+    )
+    p.add_argument(
+        "--ray-address",
+        default=None,
+        help="with --executor ray: host:port (or auto) of an existing Ray cluster; default: a local Ray",
+    )
+    p.add_argument(
+        "--gpus-per-run", type=float, default=0.0, help="with --executor ray: GPUs each task reserves"
+    )
+    p.add_argument(
+        "--shard",
+        default="1/1",
+        help="run only shard i of n (i/n) of the runs, or auto: the SLURM array task's; see --merge",
+    )
     p.add_argument(
         "--out", type=Path, default=Path("leaderboard"), help="output folder (default leaderboard/)"
     )
@@ -155,6 +187,7 @@ def leaderboard_command(args: argparse.Namespace) -> int:
         return _summary(args.out, records, written)
 
     check_training_args(args)
+    check_leaderboard_args(args)
     shard = parse_shard(args.shard)
     source, preset = _source(args)
     overrides = {k: getattr(args, k) for k in OVERRIDES if getattr(args, k) is not None}
@@ -193,7 +226,19 @@ def leaderboard_command(args: argparse.Namespace) -> int:
             bar.update(tasks[split], completed=done, total=total)
 
         caches = prepare_caches(plan.data, workers=args.workers, progress=progress)
-    runner = Runner(plan, args.out, caches, jobs=args.jobs, shard=shard)
+    executor, jobs = None, args.jobs or 1
+    if args.executor == "ray":
+        from predzoo.leaderboard.ray_executor import RayExecutor
+
+        executor = RayExecutor(
+            args.ray_address, cpus_per_run=args.cpus_per_run, gpus_per_run=args.gpus_per_run
+        )
+        if args.jobs is None:
+            executor.open()
+            jobs = executor.capacity()
+    runner = Runner(
+        plan, args.out, caches, jobs=jobs, shard=shard, cpus_per_run=args.cpus_per_run, executor=executor
+    )
     view = LeaderboardView(runner.records, console=console)
     runner.on_change = view.changed
     try:

@@ -14,6 +14,7 @@ from predzoo.evaluation.baselines import constant_velocity
 from predzoo.evaluation.evaluate import predictions
 from predzoo.evaluation.maps import EvalMaps
 from predzoo.evaluation.metrics import MetricAccumulator, format_table
+from predzoo.evaluation.per_target import PER_TARGET, save_per_target
 from predzoo.pipeline import DataSource
 
 PLOTS = 4
@@ -31,7 +32,8 @@ def evaluate_run(
 ) -> tuple[dict[str, float], dict[str, float]]:
     """Metrics of the run's best checkpoint and of the constant-velocity baseline on ``test_cache``.
 
-    Writes ``metrics.json`` (both, plus provenance) and ``plots/*.png`` into ``run_dir``.
+    Writes ``metrics.json`` (both, plus provenance), ``per_target.npz`` (:func:`~predzoo.evaluation.per_target.save_per_target`) and
+    ``plots/*.png`` into ``run_dir``.
     """
     from predzoo.reports.plots import plot_sample
 
@@ -60,6 +62,7 @@ def evaluate_run(
         if progress:
             progress(done, len(dataset))
     metrics, baseline = acc.compute(), base.compute()
+    save_per_target(run_dir / PER_TARGET, acc.tokens, acc.per_sample())
     (run_dir / "metrics.json").write_text(
         json.dumps(
             {

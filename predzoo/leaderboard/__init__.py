@@ -22,10 +22,11 @@ from rich.console import Console
 from predzoo.leaderboard.findings import Finding, findings
 from predzoo.leaderboard.plan import DataSpec, Plan, Run, Table, build_plan, parse_shard
 from predzoo.leaderboard.report import merge, write_report
-from predzoo.leaderboard.runner import Runner, RunRecord, prepare_caches
+from predzoo.leaderboard.runner import Executor, Runner, RunRecord, prepare_caches
 
 __all__ = [
     "DataSpec",
+    "Executor",
     "Finding",
     "Plan",
     "Run",
@@ -53,15 +54,28 @@ def run_leaderboard(
     live: bool | None = None,
     workers: int = 2,
     launcher: str | None = None,
+    cpus_per_run: int = 1,
+    executor: Executor | None = None,
 ) -> list[RunRecord]:
     """Prepare the caches (unless given), run this shard's unfinished runs with a live view, return every record.
 
     :param launcher: ``forkserver`` or ``subprocess`` (default: :func:`~predzoo.leaderboard.runner.default_launcher`).
+    :param cpus_per_run: torch threads of each run (results do not depend on ``jobs``).
+    :param executor: run workers elsewhere, e.g. :class:`~predzoo.leaderboard.ray_executor.RayExecutor`.
     """
     from predzoo.leaderboard.view import LeaderboardView
 
     caches = caches or prepare_caches(plan.data, workers=workers)
-    runner = Runner(plan, Path(out), caches, jobs=jobs, shard=shard, launcher=launcher)
+    runner = Runner(
+        plan,
+        Path(out),
+        caches,
+        jobs=jobs,
+        shard=shard,
+        launcher=launcher,
+        cpus_per_run=cpus_per_run,
+        executor=executor,
+    )
     view = LeaderboardView(runner.records, console=console, live=live)
     runner.on_change = view.changed
     with view:

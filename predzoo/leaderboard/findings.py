@@ -1,8 +1,12 @@
 """The paper's qualitative findings, checked against the numbers a leaderboard measured.
 
-Each finding is *holds*, *does not hold* or *not measured* (a run it needs is missing or failed). The
-comparison is on the mean over seeds, strict (a tie does not hold); the detail gives the numbers, with
-the std over seeds when there are several, so a reader can judge whether a gap is within the noise.
+Each finding is a claim about the sign of a difference between rows ("Traversals + LV goes off-road
+less than LV only"). It is judged by the paired bootstrap of :mod:`~predzoo.leaderboard.stats` over
+seeds and test targets: **holds** when the 95 % interval of the difference lies on the paper's side of
+zero, **contradicted** when it lies on the other side, **inconclusive** when it contains zero (or a row
+has fewer than :data:`~predzoo.leaderboard.stats.MIN_SEEDS` seeds), **not measured** when a run it
+needs is missing or failed. A claim made of several comparisons (every traversal-conditioned decoder
+below every other; two encoder steps) holds when all of them hold and is contradicted when any is.
 
 Decoders are recognised by their plugin (``pgp``, ``traversal_only``, ``lv_only``, ...) with the
 :data:`~predzoo.leaderboard.plan.COMPARISON_ENCODER`; the encoder ablation by the preset names of
@@ -17,8 +21,20 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from predzoo.leaderboard.plan import COMPARISON_ENCODER
+from predzoo.leaderboard.stats import (
+    CONTRADICTED,
+    HOLDS,
+    INCONCLUSIVE,
+    Difference,
+    PerTarget,
+    aligned,
+    combine,
+    paired_bootstrap,
+    verdict,
+)
 
-HOLDS, DOES_NOT_HOLD, NOT_MEASURED = "holds", "does not hold", "not measured"
+NOT_MEASURED = "not measured"
+__all__ = ["CONTRADICTED", "HOLDS", "INCONCLUSIVE", "NOT_MEASURED", "Finding", "compare", "findings"]
 #: decoders that decode along sampled lane-graph traversals, and the paper's other decoders (Table 3).
 TRAVERSAL_DECODERS = ("pgp", "traversal_only")
 OTHER_DECODERS = ("mtp", "lv_only", "goals_lv")
@@ -27,6 +43,8 @@ ENCODER_STEPS = ("suc", "suc_prox", "suc_prox_attn")
 
 Combo = tuple[str, str]
 Results = Mapping[Combo, Sequence[Mapping[str, float]]]
+#: combination → each finished seed's per-target values (same order as its results), where stored
+Targets = Mapping[Combo, Sequence[PerTarget]]
 
 
 @dataclass(frozen=True)
@@ -37,32 +55,42 @@ class Finding:
     detail: str
     #: the means it rests on, by combination label
     values: dict[str, float] = field(default_factory=dict)
+    #: each comparison it rests on: "A − B" → [estimate, low, high] of the difference (95 % interval)
+    intervals: dict[str, list[float]] = field(default_factory=dict)
+
+
+def _label(c: Combo) -> str:
+    return f"{c[0]}+{c[1]}"
+
+
+def compare(results: Results, targets: Targets, a: Combo, b: Combo, metric: str) -> Difference:
+    """The paired bootstrap interval of ``metric``'s mean(a) − mean(b) (see :mod:`~predzoo.leaderboard.stats`)."""
+    groups, means = [], []
+    for c in (a, b):
+        runs = list(results.get(c, ()))
+        per = list(targets.get(c, ()))
+        if len(per) != len(runs):  # not stored for every seed: compare seed means
+            per = [None] * len(runs)
+        keep = [i for i, r in enumerate(runs) if metric in r]
+        groups.append([per[i] for i in keep])
+        means.append([runs[i][metric] for i in keep])
+    ma, mb = aligned(groups, means, metric)
+    return paired_bootstrap(ma, mb)
 
 
 class _Numbers:
-    """Means and stds of the measured combinations."""
+    """Means of the measured combinations, and paired comparisons between them."""
 
-    def __init__(self, results: Results, plugins: Mapping[str, str]) -> None:
+    def __init__(self, results: Results, plugins: Mapping[str, str], targets: Targets) -> None:
         self.results = {c: list(r) for c, r in results.items() if r}
         self.plugins = plugins
+        self.targets = targets
 
-    def stats(self, combo: Combo, metric: str) -> tuple[float, float, int] | None:
+    def mean(self, combo: Combo, metric: str) -> float | None:
         vals = np.array([r[metric] for r in self.results.get(combo, ()) if metric in r], np.float64)
         if vals.size == 0 or not np.isfinite(vals).all():
             return None
-        return float(vals.mean()), float(vals.std(ddof=1)) if vals.size > 1 else 0.0, int(vals.size)
-
-    def mean(self, combo: Combo, metric: str) -> float | None:
-        s = self.stats(combo, metric)
-        return None if s is None else s[0]
-
-    def text(self, combo: Combo, metric: str) -> str:
-        s = self.stats(combo, metric)
-        if s is None:
-            return "–"
-        mean, std, n = s
-        label = f"{combo[0]}+{combo[1]}"
-        return f"{label} {mean:.4f}" + (f" ± {std:.4f}" if n > 1 else "")
+        return float(vals.mean())
 
     def decoder(self, plugin: str, metric: str, encoder: str = COMPARISON_ENCODER) -> Combo | None:
         """The measured ``encoder`` combination whose decoder is ``plugin`` (the preset of that name first)."""
@@ -70,83 +98,93 @@ class _Numbers:
         candidates.sort(key=lambda c: c[1] != plugin)
         return next((c for c in candidates if self.mean(c, metric) is not None), None)
 
+    def claim(
+        self, fid: str, claim: str, metric: str, pairs: Sequence[tuple[Combo, Combo]], expected: int
+    ) -> Finding:
+        """Each pair (A, B) claims sign(mean A − mean B) == ``expected``; the finding combines them."""
+        verdicts, parts, intervals = [], [], {}
+        for a, b in pairs:
+            d = compare(self.results, self.targets, a, b, metric)
+            v = verdict(d, expected)
+            verdicts.append(v)
+            key = f"{_label(a)} − {_label(b)}"
+            intervals[key] = [d.estimate, d.low, d.high]
+            seeds = f"{d.seeds[0]} vs {d.seeds[1]} seeds" + (
+                f", {d.targets} paired targets" if d.targets else ", seed means"
+            )
+            parts.append(f"{key} = {d.text(4)} ({seeds}): {v}")
+        combos = dict.fromkeys(c for pair in pairs for c in pair)
+        values = {_label(c): m for c in combos if (m := self.mean(c, metric)) is not None}
+        side = "<" if expected < 0 else ">"
+        detail = f"{metric}, claim A {side} B, 95 % interval of A − B: " + "; ".join(parts)
+        return Finding(fid, claim, combine(verdicts), detail, values, intervals)
 
-def _pair(n: _Numbers, fid: str, claim: str, metric: str, better: str, worse: str, need: str) -> Finding:
-    """``better``'s mean of ``metric`` is above ``worse``'s (both decoder plugins, with gat2)."""
-    a, b = n.decoder(better, metric), n.decoder(worse, metric)
-    if a is None or b is None:
-        missing = ", ".join(p for p, c in ((better, a), (worse, b)) if c is None)
-        return Finding(fid, claim, NOT_MEASURED, f"needs {need}; no {metric} for: {missing}")
-    va, vb = n.mean(a, metric), n.mean(b, metric)
-    assert va is not None and vb is not None
-    status = HOLDS if va > vb else DOES_NOT_HOLD
-    sign = ">" if va > vb else ("=" if va == vb else "<")
-    detail = f"{metric}: {n.text(a, metric)} {sign} {n.text(b, metric)}"
-    return Finding(fid, claim, status, detail, {f"{a[0]}+{a[1]}": va, f"{b[0]}+{b[1]}": vb})
+
+def _not_measured(fid: str, claim: str, need: str) -> Finding:
+    return Finding(fid, claim, NOT_MEASURED, need)
 
 
-def findings(results: Results, decoder_plugins: Mapping[str, str] | None = None) -> list[Finding]:
-    """Check the paper's four qualitative findings.
+def findings(
+    results: Results, decoder_plugins: Mapping[str, str] | None = None, targets: Targets | None = None
+) -> list[Finding]:
+    """Judge the paper's four qualitative findings.
 
     :param results: (encoder preset, decoder preset) → the metrics of each finished seed.
     :param decoder_plugins: decoder preset → its plugin name (default: the preset name).
+    :param targets: the same combinations → each seed's per-target values, for the paired bootstrap
+        (without them, seed means are compared).
     """
-    n = _Numbers(results, decoder_plugins or {})
+    n = _Numbers(results, decoder_plugins or {}, targets or {})
     out = []
 
-    # 1. Table 3: traversal-conditioned decoders go off-road least.
+    # 1. Table 3: traversal-conditioned decoders go off-road least: each below each other decoder.
     claim = "Traversal-conditioned decoders (Traversals + LV, Traversal only) have the lowest off-road rate (Table 3)"
     metric = "OffRoadRate"
     trav = [c for p in TRAVERSAL_DECODERS if (c := n.decoder(p, metric))]
     other = [c for p in OTHER_DECODERS if (c := n.decoder(p, metric))]
     if not trav or not other:
+        measured = ", ".join(c[1] for c in trav + other) or "none"
         out.append(
-            Finding(
+            _not_measured(
                 "offroad",
                 claim,
-                NOT_MEASURED,
                 f"needs {COMPARISON_ENCODER} with a traversal-conditioned decoder ({', '.join(TRAVERSAL_DECODERS)}) "
-                f"and another ({', '.join(OTHER_DECODERS)}); measured: "
-                + (", ".join(f"{c[1]}" for c in trav + other) or "none"),
+                f"and another ({', '.join(OTHER_DECODERS)}); measured: {measured}",
             )
         )
     else:
-        worst = max(trav, key=lambda c: n.mean(c, metric) or 0.0)
-        best_other = min(other, key=lambda c: n.mean(c, metric) or 0.0)
-        vw, vo = n.mean(worst, metric), n.mean(best_other, metric)
-        assert vw is not None and vo is not None
-        status = HOLDS if vw < vo else DOES_NOT_HOLD
-        detail = (
-            f"{metric}: highest traversal-conditioned {n.text(worst, metric)} "
-            f"{'<' if vw < vo else ('=' if vw == vo else '>')} lowest other {n.text(best_other, metric)}"
-        )
-        values = {f"{c[0]}+{c[1]}": n.mean(c, metric) or 0.0 for c in trav + other}
-        out.append(Finding("offroad", claim, status, detail, values))
+        out.append(n.claim("offroad", claim, metric, [(t, o) for t in trav for o in other], expected=-1))
 
     # 2. Table 4: sampled traversals spread the modes over more lanes than the latent variable alone.
-    out.append(
-        _pair(
-            n,
+    # 3. Table 5: the latent variable adds longitudinal (speed) diversity to the traversals.
+    for fid, text, metric, better, worse in (
+        (
             "lanes",
             "Traversals + LV reaches more distinct final lanes than LV only (Table 4)",
             "lanes_10",
             "pgp",
             "lv_only",
-            f"{COMPARISON_ENCODER} with pgp and lv_only",
-        )
-    )
-    # 3. Table 5: the latent variable adds longitudinal (speed) diversity to the traversals.
-    out.append(
-        _pair(
-            n,
+        ),
+        (
             "speed",
             "Traversals + LV has a higher σ²speed than Traversal only (Table 5)",
             "var_speed_10",
             "pgp",
             "traversal_only",
-            f"{COMPARISON_ENCODER} with pgp and traversal_only",
-        )
-    )
+        ),
+    ):
+        a, b = n.decoder(better, metric), n.decoder(worse, metric)
+        if a is None or b is None:
+            missing = ", ".join(p for p, c in ((better, a), (worse, b)) if c is None)
+            out.append(
+                _not_measured(
+                    fid,
+                    text,
+                    f"needs {COMPARISON_ENCODER} with {better} and {worse}; no {metric} for: {missing}",
+                )
+            )
+        else:
+            out.append(n.claim(fid, text, metric, [(a, b)], expected=+1))
 
     # 4. Table 2: proximal edges, then agent-node attention, each lower minADE_10.
     claim = (
@@ -157,29 +195,9 @@ def findings(results: Results, decoder_plugins: Mapping[str, str] | None = None)
     if any(c is None for c in steps):
         missing = ", ".join(e for e, c in zip(ENCODER_STEPS, steps, strict=True) if c is None)
         out.append(
-            Finding(
-                "encoder",
-                claim,
-                NOT_MEASURED,
-                f"needs pgp with {', '.join(ENCODER_STEPS)}; missing: {missing}",
-            )
+            _not_measured("encoder", claim, f"needs pgp with {', '.join(ENCODER_STEPS)}; missing: {missing}")
         )
     else:
-        combos = [c for c in steps if c is not None]
-        vals = [n.mean(c, metric) or 0.0 for c in combos]
-        prox, attn = vals[1] < vals[0], vals[2] < vals[1]
-        status = HOLDS if prox and attn else DOES_NOT_HOLD
-        detail = (
-            f"{metric}: {n.text(combos[0], metric)} → {n.text(combos[1], metric)} "
-            f"({'better' if prox else 'not better'}) → {n.text(combos[2], metric)} ({'better' if attn else 'not better'})"
-        )
-        out.append(
-            Finding(
-                "encoder",
-                claim,
-                status,
-                detail,
-                {f"{c[0]}+{c[1]}": v for c, v in zip(combos, vals, strict=True)},
-            )
-        )
+        s0, s1, s2 = (c for c in steps if c is not None)
+        out.append(n.claim("encoder", claim, metric, [(s1, s0), (s2, s1)], expected=-1))
     return out

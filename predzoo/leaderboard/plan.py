@@ -16,8 +16,9 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import os
 import tempfile
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -37,6 +38,8 @@ HIGHER_IS_BETTER = frozenset(DIVERSITY_METRICS)
 COMPARISON_TABLE = "decoders"
 #: the best encoder of paper Table 2, used for the comparison of every decoder.
 COMPARISON_ENCODER = "gat2"
+#: the row every other row of a table is compared with: the paper's full model (Table 2's last row)
+FULL_MODEL = (COMPARISON_ENCODER, "pgp")
 #: ``--tables`` words → table names of ``registry.toml`` (``all`` is every table).
 TABLE_GROUPS: dict[str, tuple[str, ...]] = {
     "encoder": ("encoder_ablation",),
@@ -199,8 +202,10 @@ class Plan:
         )
 
 
-def parse_shard(text: str) -> tuple[int, int]:
-    """``"2/4"`` → (2, 4)."""
+def parse_shard(text: str, env: Mapping[str, str] | None = None) -> tuple[int, int]:
+    """``"2/4"`` → (2, 4); ``"auto"`` → this SLURM array task's shard (:func:`slurm_shard`)."""
+    if text.strip() == "auto":
+        return slurm_shard(os.environ if env is None else env)
     try:
         i, n = (int(x) for x in text.split("/"))
     except ValueError:
@@ -208,6 +213,34 @@ def parse_shard(text: str) -> tuple[int, int]:
     if not 1 <= i <= n:
         raise PredzooError(f"--shard {text}: i must be between 1 and n")
     return i, n
+
+
+def slurm_shard(env: Mapping[str, str]) -> tuple[int, int]:
+    """(i, n) of a SLURM array task: its place among ``SLURM_ARRAY_TASK_COUNT`` tasks.
+
+    The place, not the raw id, so ``--array=0-3``, ``--array=1-4`` and ``--array=0-6:2`` all give shards
+    1..4 (``SLURM_ARRAY_TASK_MIN`` and ``SLURM_ARRAY_TASK_STEP`` are subtracted and divided out).
+    """
+    task, count = env.get("SLURM_ARRAY_TASK_ID"), env.get("SLURM_ARRAY_TASK_COUNT")
+    if not task or not count:
+        raise PredzooError(
+            "--shard auto: not a SLURM array task (SLURM_ARRAY_TASK_ID and SLURM_ARRAY_TASK_COUNT are "
+            "not set); run it under sbatch --array, or pass --shard i/n"
+        )
+    try:
+        tid, n = int(task), int(count)
+        low, step = int(env.get("SLURM_ARRAY_TASK_MIN") or 0), int(env.get("SLURM_ARRAY_TASK_STEP") or 1)
+    except ValueError:
+        raise PredzooError(
+            f"--shard auto: SLURM_ARRAY_TASK_ID={task!r} / SLURM_ARRAY_TASK_COUNT={count!r} are not numbers"
+        ) from None
+    index, rest = divmod(tid - low, max(1, step))
+    if rest or not 0 <= index < n:
+        raise PredzooError(
+            f"--shard auto: SLURM_ARRAY_TASK_ID={tid} is not one of the {n} tasks of the array "
+            f"(min {low}, step {step}); a leaderboard's array must be one contiguous range"
+        )
+    return index + 1, n
 
 
 # ------------------------------------------------------------------------------------------ tables

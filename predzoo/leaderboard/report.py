@@ -4,14 +4,19 @@ Written into ``--out``::
 
     leaderboard.md            every table, the paper's findings checked, failed runs, every run
     tables/<table>.md|.csv    one file each per table (no paths or timings, so shards merge to the same bytes)
-    plots/<table>.png         bar charts of each table's columns (std over seeds as error bars)
+    plots/<table>.png         bar charts of each table's columns (95 % intervals over seeds as error bars)
+    plots/<table>-vs-full.png each row's difference from the full model, with its bootstrap interval
     findings.json             the findings, machine-readable
+    comparisons.json          each row minus the full model, per metric: estimate, interval, verdict
     runs.json                 the plan and every run's record (written by the runner, rewritten here)
 
-A Markdown cell is ``mean ± std`` over the finished seeds (just the mean for one seed), then the
-paper's value in brackets where the row has one; the best value of each column is **bold** (lowest,
-except the diversity columns, where the highest is). CSV carries full precision: ``<metric>`` (mean),
-``<metric>_std`` (blank for one seed) and ``<metric>_paper``.
+A Markdown cell is ``mean ± h`` over the finished seeds, h the half-width of the 95 % Student-t
+interval (just the mean for one seed), then the paper's value in brackets where the row has one; the
+best value of each column is **bold** (lowest, except the diversity columns, where the highest is). CSV
+carries full precision: ``<metric>`` (mean), ``<metric>_std`` and ``<metric>_ci95`` (blank for one seed)
+and ``<metric>_paper``. Every row is also compared with the full model (``gat2`` + ``pgp``) by the paired
+bootstrap of :mod:`~predzoo.leaderboard.stats`, and where the paper has both values the verdict says
+whether the paper's sign of the difference holds on this data.
 """
 
 from __future__ import annotations
@@ -28,8 +33,9 @@ from typing import Any
 from predzoo import __version__
 from predzoo.errors import PredzooError
 from predzoo.evaluation.metrics import summarize
-from predzoo.leaderboard.findings import Finding, findings
-from predzoo.leaderboard.plan import HIGHER_IS_BETTER, Plan, Row, Table
+from predzoo.evaluation.per_target import PER_TARGET, load_per_target
+from predzoo.leaderboard.findings import Finding, compare, findings
+from predzoo.leaderboard.plan import FULL_MODEL, HIGHER_IS_BETTER, Plan, Row, Table
 from predzoo.leaderboard.runner import (
     DONE,
     ELSEWHERE,
@@ -42,6 +48,7 @@ from predzoo.leaderboard.runner import (
     RunRecord,
     write_runs_json,
 )
+from predzoo.leaderboard.stats import HOLDS, INCONCLUSIVE, MIN_SEEDS, PerTarget, t_interval, verdict
 from predzoo.leaderboard.worker import write_json
 
 DIGITS = 3
@@ -94,6 +101,19 @@ class RowResult:
 
 def by_key(records: Sequence[RunRecord]) -> dict[str, RunRecord]:
     return {r.key: r for r in records}
+
+
+def combo_targets(plan: Plan, records: Sequence[RunRecord]) -> dict[tuple[str, str], list[PerTarget]]:
+    """(encoder, decoder) → each finished seed's ``per_target.npz`` (``None`` where it has none), as
+    :func:`combo_results` orders them."""
+    recs = by_key(records)
+    out: dict[tuple[str, str], list[PerTarget]] = {}
+    for run in plan.runs:
+        rec = recs.get(run.key)
+        if rec is not None and rec.state == DONE and rec.metrics:
+            per = load_per_target(Path(rec.run_dir) / PER_TARGET) if rec.run_dir else None
+            out.setdefault(run.combo, []).append(per)
+    return out
 
 
 def combo_results(plan: Plan, records: Sequence[RunRecord]) -> dict[tuple[str, str], list[dict[str, float]]]:
@@ -167,11 +187,11 @@ def markdown_table(table: Table, rows: Sequence[RowResult]) -> str:
             if stats is None or m not in stats:
                 cell = "–"
             else:
-                mean, std, n = stats[m]
+                mean, _, n = stats[m]
                 shown = _fmt(mean)
                 cell = f"**{shown}**" if best.get(m) == shown and not r.baseline else shown
                 if n > 1:
-                    cell += f" ± {_fmt(std)}"
+                    cell += f" ± {_fmt(t_interval([x[m] for x in r.metrics if m in x])[1])}"
             if m in r.row.paper:
                 cell += f" [{_paper(r.row.paper[m])}]"
             cells.append(cell)
@@ -185,7 +205,7 @@ def csv_table(table: Table, rows: Sequence[RowResult]) -> str:
     writer = csv.writer(buf, lineterminator="\n")
     head = ["table", "label", "encoder", "decoder", "status", "seeds_done", "seeds_total"]
     for m in table.metrics:
-        head += [m, f"{m}_std", f"{m}_paper"]
+        head += [m, f"{m}_std", f"{m}_ci95", f"{m}_paper"]
     writer.writerow([*head, "error"])
     for r in rows:
         stats = summarize({"x": r.metrics})["x"] if r.metrics else None
@@ -200,13 +220,78 @@ def csv_table(table: Table, rows: Sequence[RowResult]) -> str:
         ]
         for m in table.metrics:
             mean, std, n = stats[m] if stats and m in stats else (None, None, 0)
+            half = t_interval([x[m] for x in r.metrics if m in x])[1] if n > 1 else None
             line += [
                 repr(mean) if mean is not None else "",
                 repr(std) if n > 1 else "",
+                repr(half) if half is not None else "",
                 repr(r.row.paper[m]) if m in r.row.paper else "",
             ]
         writer.writerow([*line, r.error()])
     return buf.getvalue()
+
+
+#: how a difference cell marks the verdict on the paper's sign
+MARKS = {HOLDS: "✓", "contradicted": "✗", INCONCLUSIVE: "?"}
+
+
+def comparisons(
+    table: Table,
+    rows: Sequence[RowResult],
+    results: dict[tuple[str, str], list[dict[str, float]]],
+    targets: dict[tuple[str, str], list[PerTarget]],
+) -> list[dict[str, Any]]:
+    """Each measured row minus the full model (:data:`~predzoo.leaderboard.plan.FULL_MODEL`), per metric.
+
+    Per metric: the estimate and 95 % interval of the paired bootstrap, the seeds and paired targets it
+    used, the paper's difference (where the paper has both values) and the verdict on its sign.
+    """
+    full = next((r for r in rows if not r.baseline and r.row.combo == FULL_MODEL and r.metrics), None)
+    if full is None:
+        return []
+    out = []
+    for r in rows:
+        if r.baseline or not r.metrics or r.row.combo == FULL_MODEL:
+            continue
+        cells: dict[str, Any] = {}
+        for m in table.metrics:
+            if not any(m in x for x in r.metrics) or not any(m in x for x in full.metrics):
+                continue
+            d = compare(results, targets, r.row.combo, FULL_MODEL, m)
+            p_row, p_full = r.row.paper.get(m), full.row.paper.get(m)
+            paper = None if p_row is None or p_full is None else p_row - p_full
+            expected = 0 if not paper else (1 if paper > 0 else -1)
+            cells[m] = {
+                "estimate": d.estimate,
+                "low": d.low,
+                "high": d.high,
+                "seeds": list(d.seeds),
+                "targets": d.targets,
+                "paper": paper,
+                "verdict": verdict(d, expected) if expected else None,
+            }
+        out.append(
+            {"label": r.row.label, "encoder": r.row.encoder, "decoder": r.row.decoder, "metrics": cells}
+        )
+    return out
+
+
+def comparison_markdown(table: Table, comps: Sequence[dict[str, Any]]) -> str:
+    header = ["Model", *table.metrics]
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join([":---"] + ["---:"] * len(table.metrics)) + "|"]
+    for c in comps:
+        cells = [c["label"]]
+        for m in table.metrics:
+            x = c["metrics"].get(m)
+            if x is None:
+                cells.append("–")
+                continue
+            cell = f"{x['estimate']:+.{DIGITS}f} [{x['low']:+.{DIGITS}f}, {x['high']:+.{DIGITS}f}]"
+            if x["verdict"]:
+                cell += f" {MARKS[x['verdict']]} ({x['paper']:+.2f})"
+            cells.append(cell)
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def _seconds(s: float | None) -> str:
@@ -242,6 +327,8 @@ def write_report(
     (out / "tables").mkdir(parents=True, exist_ok=True)
     written: dict[str, Path] = {}
     sections = []
+    results, targets = combo_results(plan, records), combo_targets(plan, records)
+    all_comparisons: dict[str, list[dict[str, Any]]] = {}
     for table in plan.tables:
         rows = table_results(plan, table, records)
         md, text = markdown_table(table, rows), csv_table(table, rows)
@@ -250,21 +337,55 @@ def write_report(
         written[f"{table.name}.md"] = out / "tables" / f"{table.name}.md"
         written[f"{table.name}.csv"] = out / "tables" / f"{table.name}.csv"
         section = f"## {table.title}\n\n{md}\n"
-        results = {
+        shown = {
             (r.row.label if not r.baseline else "constant velocity"): r.metrics for r in rows if r.metrics
         }
-        if plots and results:
+        if plots and shown:
             from predzoo.reports.plots import plot_metrics_bars
 
+            errors = {
+                label: {m: t_interval([x[m] for x in ms if m in x])[1] for m in table.metrics}
+                for label, ms in shown.items()
+            }
             png = plot_metrics_bars(
-                results, table.metrics, out / "plots" / f"{table.name}.png", title=table.title
+                shown, table.metrics, out / "plots" / f"{table.name}.png", title=table.title, errors=errors
             )
             written[f"{table.name}.png"] = png
             section += f"\n![{table.caption}](plots/{table.name}.png)\n"
+        comps = comparisons(table, rows, results, targets)
+        if comps:
+            all_comparisons[table.name] = comps
+            full = " + ".join(FULL_MODEL)
+            section += (
+                f"\nDifference from the full model ({full}), row − full, mean and 95 % interval of the "
+                "paired bootstrap over seeds and test targets; ✓ / ✗ / ?: the paper's sign of the "
+                "difference (in brackets) holds / is contradicted / is inconclusive here"
+                f" (inconclusive whenever a row has fewer than {MIN_SEEDS} seeds).\n\n"
+                f"{comparison_markdown(table, comps)}\n"
+            )
+            if plots:
+                from predzoo.reports.plots import plot_differences
+
+                png = plot_differences(
+                    {
+                        c["label"]: {
+                            m: (x["estimate"], x["low"], x["high"], x["paper"])
+                            for m, x in c["metrics"].items()
+                        }
+                        for c in comps
+                    },
+                    table.metrics,
+                    out / "plots" / f"{table.name}-vs-full.png",
+                    title=f"{table.title}: row − {full} (95 % intervals; x: the paper's difference)",
+                )
+                written[f"{table.name}-vs-full.png"] = png
+                section += f"\n![difference from the full model](plots/{table.name}-vs-full.png)\n"
         sections.append(section)
+    write_json(out / "comparisons.json", {"full_model": list(FULL_MODEL), "tables": all_comparisons})
+    written["comparisons.json"] = out / "comparisons.json"
 
     plugins = {r.decoder: r.provenance.get("decoder", {}).get("name", r.decoder) for r in plan.runs}
-    found = findings(combo_results(plan, records), plugins)
+    found = findings(results, plugins, targets)
     write_json(out / "findings.json", {"findings": [dataclasses.asdict(f) for f in found]})
     written["findings.json"] = out / "findings.json"
 
@@ -282,7 +403,8 @@ def write_report(
         + (f" ({reused} finished earlier, reused)" if reused else "")
         + f"; worker time {_seconds(total)}",
         "",
-        f"Cells: mean ± std over the finished seeds, [the paper's value]; **bold**: the best of the column "
+        f"Cells: mean ± the half-width of the 95 % t-interval over the finished seeds, [the paper's value]; "
+        f"**bold**: the best of the column "
         f"(lowest; highest for {', '.join(sorted(HIGHER_IS_BETTER))}). The paper's values are on nuScenes "
         "with its full schedule: on other data or budgets compare orderings, not values.",
         "",
@@ -348,9 +470,11 @@ def merge(dirs: Sequence[Path]) -> tuple[Plan, list[RunRecord], list[str]]:
         raise PredzooError("--merge needs at least one leaderboard output folder")
     plan, records, shards = load_output(dirs[0])
     ident = plan.identity()
+    _found_in(dirs[0], records)
     merged = {r.key: r for r in records}
     for d in dirs[1:]:
         other, recs, more = load_output(d)
+        _found_in(d, recs)
         theirs = other.identity()
         if theirs != ident:
             differ = ", ".join(k for k in ident if ident[k] != theirs[k])
@@ -365,3 +489,12 @@ def merge(dirs: Sequence[Path]) -> tuple[Plan, list[RunRecord], list[str]]:
         shards += [s for s in more if s not in shards]
     ordered = [merged[r.key] for r in plan.runs if r.key in merged]
     return plan, ordered, shards
+
+
+def _found_in(folder: Path, records: Sequence[RunRecord]) -> None:
+    """Point each record's ``run_dir`` at its folder under ``folder`` where it is there, so a shard
+    output copied off the cluster still gives the merge its ``per_target.npz``."""
+    for r in records:
+        here = Path(folder) / "runs" / r.folder
+        if here.is_dir():
+            r.run_dir = str(here.resolve())

@@ -152,12 +152,18 @@ class Runner:
         on_change: Callable[[RunRecord], None] | None = None,
         python: str = sys.executable,
         launcher: str | None = None,
+        cpus_per_run: int = 1,
+        executor: Executor | None = None,
     ) -> None:
         self.plan, self.out, self.caches = plan, Path(out), caches
         self.jobs, self.shard = max(1, jobs), shard
         self.on_change = on_change or (lambda rec: None)
         self.python = python
         self.launcher = launcher or default_launcher()
+        #: torch threads of every run: fixed, never derived from ``jobs`` or the machine (see ``_threads``)
+        self.cpus_per_run = max(1, cpus_per_run)
+        #: where workers run: ``None`` is this machine's process pool; else e.g. a RayExecutor
+        self.executor = executor
         mine = {r.key for r in plan.shard(*shard)}
         self.records = [RunRecord.of(r, self.out) for r in plan.runs]
         for rec in self.records:
@@ -194,7 +200,14 @@ class Runner:
     # -------------------------------------------------------------------------------- workers
 
     def _threads(self) -> int:
-        return int(os.environ.get("OMP_NUM_THREADS") or max(1, (os.cpu_count() or 1) // self.jobs))
+        """``--cpus-per-run``, whatever ``--jobs`` and the machine are.
+
+        Why fixed: the thread count sets how gemm and reductions split their sums, so a run with two
+        threads differs in the low bits from the same run with one, and training amplifies that into
+        different metrics. (It used to be ``cpu_count // jobs``: ``--jobs 1`` and ``--jobs 2`` then
+        trained different numbers.)
+        """
+        return self.cpus_per_run
 
     def _start(self, run: Run, rec: RunRecord) -> Worker:
         run_dir = (self.out / "runs" / run.folder).resolve()
@@ -217,10 +230,15 @@ class Runner:
         }
         with open(run_dir / LOG, "a") as log:
             log.write(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} attempt of {run.name} ({self.launcher})\n")
-        worker = (ForkserverWorker if self.launcher == "forkserver" else SubprocessWorker)(
-            run_dir / SPEC, env, self.python
-        )
-        rec.state, rec.started, rec.progress = TRAINING, time.time(), {}
+        if self.executor is not None:
+            worker = self.executor.start(run_dir / SPEC, env)
+            rec.state = QUEUED  # until the worker's first event: the scheduler may hold it back
+        else:
+            worker = (ForkserverWorker if self.launcher == "forkserver" else SubprocessWorker)(
+                run_dir / SPEC, env, self.python
+            )
+            rec.state = TRAINING
+        rec.started, rec.progress = time.time(), {}
         rec.error = None
         return worker
 
@@ -230,6 +248,7 @@ class Runner:
             kind = ev.get("event")
             p = rec.progress
             if kind == "start":
+                rec.state = TRAINING
                 p.update(epochs=ev["epochs"], epoch=ev["start_epoch"], steps=ev["steps_per_epoch"], step=0)
             elif kind == "resumed":
                 p["resumed_at"] = ev["epoch"]
@@ -245,7 +264,7 @@ class Runner:
                 rec.error = ev.get("error")
             self._changed(rec)
 
-    def _finish(self, run: Run, rec: RunRecord, rc: int) -> None:
+    def _finish(self, run: Run, rec: RunRecord, rc: int, worker: Worker | None = None) -> None:
         run_dir = self.out / "runs" / run.folder
         data = finished(run, run_dir)
         status = read_json(run_dir / STATUS) or {}
@@ -256,6 +275,9 @@ class Runner:
         else:
             rec.state = FAILED
             rec.error = status.get("error") if status.get("state") == FAILED else rec.error
+            if not rec.error and worker is not None and worker.error:
+                rec.error = worker.error
+                update_status(run_dir, state=FAILED, error=rec.error)
             if not rec.error:
                 how = f"killed by signal {-rc}" if rc < 0 else f"exited with status {rc}"
                 rec.error = (
@@ -270,6 +292,8 @@ class Runner:
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / REGISTRY).write_text(self.plan.registry_text)
         queue = deque(self.todo())
+        if self.executor is not None and queue:
+            self.executor.open()
         for rec in self.records:
             self._changed(rec)
         self.save()
@@ -290,7 +314,7 @@ class Runner:
                         continue
                     reader.join(timeout=5)
                     del running[key]
-                    self._finish(run, rec, rc)
+                    self._finish(run, rec, rc, worker)
                     self.save()
                 time.sleep(0.1)
         except BaseException:
@@ -300,6 +324,9 @@ class Runner:
                 self._changed(rec)
             self.save()
             raise
+        finally:
+            if self.executor is not None:
+                self.executor.close()
         return self.records
 
 
@@ -321,8 +348,24 @@ def default_launcher() -> str:
     return "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "subprocess"
 
 
+class Executor:
+    """Runs workers somewhere other than this machine's process pool (:mod:`~predzoo.leaderboard.ray_executor`)."""
+
+    def open(self) -> None:
+        """Connect (or start a local cluster); called once, before the first worker."""
+
+    def start(self, spec: Path, env: dict[str, str]) -> Worker:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Disconnect (and stop a cluster this executor started)."""
+
+
 class Worker:
     """A running worker process: its exit status, its events, and a way to stop it."""
+
+    #: why it ended, when the exit status alone cannot say (a scheduler's error)
+    error: str | None = None
 
     def poll(self) -> int | None:
         """The exit status (negative: killed by that signal), or ``None`` while it runs."""

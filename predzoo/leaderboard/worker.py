@@ -164,8 +164,9 @@ def run_spec(spec_path: Path) -> int:
     run_dir = spec_path.parent
     spec = json.loads(spec_path.read_text())
     _die_with_parent()
-    signal.signal(signal.SIGTERM, _interrupt)
-    signal.signal(signal.SIGINT, _interrupt)
+    with suppress(ValueError):  # not the main thread (some schedulers): their own cancel applies
+        signal.signal(signal.SIGTERM, _interrupt)
+        signal.signal(signal.SIGINT, _interrupt)
     with _locked(run_dir) as ok:
         if not ok:
             emit({"event": "failed", "error": f"another process is already running {run_dir.name}"})
@@ -226,6 +227,51 @@ def child(spec_path: str, env: dict[str, str], cwd: str, conn: Any) -> None:
         sys.stderr.flush()
         conn.close()
     sys.exit(code)
+
+
+#: where a scheduler-run worker (Ray) appends its events, one JSON line each; the leaderboard tails it.
+EVENTS = "events.jsonl"
+
+
+def scheduled(spec_path: str, env: dict[str, str], cwd: str) -> int:
+    """Entry point of a worker started by a scheduler (a Ray task): events go to ``events.jsonl``.
+
+    The run folder must be on a file system the leaderboard sees too (it is on one machine, and on a
+    cluster the caches and run folders already have to be shared).
+    """
+    global _sink
+    os.environ.update(env)
+    with suppress(OSError):
+        os.chdir(cwd)
+    run_dir = Path(spec_path).parent
+    with open(run_dir / LOG, "a") as log, open(run_dir / EVENTS, "a") as events:
+
+        def to_file(event: dict[str, Any]) -> None:
+            events.write(json.dumps(event, default=str) + "\n")
+            events.flush()
+
+        _sink = to_file
+        with _redirected(log):
+            return run_spec(Path(spec_path))
+
+
+@contextmanager
+def _redirected(log: Any) -> Iterator[None]:
+    """stdout and stderr (the file descriptors: C libraries too) into ``log`` for the duration."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = os.dup(1), os.dup(2)
+    os.dup2(log.fileno(), 1)
+    os.dup2(log.fileno(), 2)
+    try:
+        yield
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        os.close(saved[0])
+        os.close(saved[1])
 
 
 def main(argv: Sequence[str] | None = None) -> int:

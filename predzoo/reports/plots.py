@@ -281,11 +281,13 @@ def plot_metrics_bars(
     path: str | Path,
     title: str | None = None,
     labels: Mapping[str, str] | None = None,
+    errors: Mapping[str, Mapping[str, float]] | None = None,
 ) -> Path:
     """One bar panel per metric, one bar per model (error bars: std over seeds), written as a PNG.
 
     :param results: model → metrics dict, list of dicts (seeds) or ``None`` (failed: left out).
     :param columns: the metric keys to chart, one panel each.
+    :param errors: model → metric → error-bar half-height instead of the std (e.g. a 95 % interval).
     """
     stats = {m: s for m, s in summarize(results).items() if s is not None}
     models = list(stats)
@@ -300,10 +302,12 @@ def plot_metrics_bars(
     for ax, key in zip(axes.flat, columns, strict=False):
         means = np.array([stats[m].get(key, (np.nan, 0.0, 0))[0] for m in models])
         stds = np.array([stats[m].get(key, (np.nan, 0.0, 0))[1] for m in models])
+        if errors is not None:
+            stds = np.array([errors.get(m, {}).get(key, np.nan) for m in models])
         seeds = np.array([stats[m].get(key, (np.nan, 0.0, 0))[2] for m in models])
         bars = ax.bar(x, means, color=palette)
         ax.bar_label(bars, fmt="%.3g", fontsize=6, padding=2)
-        several = seeds > 1
+        several = (seeds > 1) & np.isfinite(stds)
         if several.any():
             ax.errorbar(
                 x[several], means[several], yerr=stds[several], fmt="none", ecolor="black", capsize=3, lw=1
@@ -316,6 +320,58 @@ def plot_metrics_bars(
         ax.set_visible(False)
     if title:
         fig.suptitle(title, fontsize=10)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, format="png")
+    return path
+
+
+@_default_style
+def plot_differences(
+    diffs: Mapping[str, Mapping[str, tuple[float, float, float, float | None]]],
+    columns: Sequence[str],
+    path: str | Path,
+    title: str | None = None,
+) -> Path:
+    """One panel per metric: each row's difference from a reference, its interval, the paper's as an x.
+
+    :param diffs: row label → metric → (estimate, low, high, the paper's difference or ``None``).
+    """
+    rows = list(diffs)
+    cols = min(4, max(1, len(columns)))
+    nrows = -(-len(columns) // cols)
+    fig = Figure(figsize=(3.2 * cols, 0.9 + (0.5 + 0.28 * len(rows)) * nrows), dpi=110, layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(nrows, cols, squeeze=False)
+    y = np.arange(len(rows))[::-1]
+    for ax, key in zip(axes.flat, columns, strict=False):
+        for yi, row in zip(y, rows, strict=True):
+            d = diffs[row].get(key)
+            if d is None:
+                continue
+            est, lo, hi, paper = d
+            decided = lo > 0 or hi < 0
+            ax.errorbar(
+                [est],
+                [yi],
+                xerr=[[est - lo], [hi - est]],
+                fmt="o",
+                ms=3,
+                capsize=2,
+                lw=1,
+                color="C3" if decided else "C0",
+            )
+            if paper is not None:
+                ax.plot([paper], [yi], "x", color="black", ms=4)
+        ax.axvline(0.0, color="grey", lw=0.6)
+        ax.set_title(key, fontsize=9)
+        ax.set_yticks(y, rows, fontsize=7)
+        ax.tick_params(axis="x", labelsize=7)
+        ax.grid(True, axis="x", lw=0.3, alpha=0.5)
+    for ax in list(axes.flat)[len(columns) :]:
+        ax.set_visible(False)
+    if title:
+        fig.suptitle(title, fontsize=9)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, format="png")

@@ -32,7 +32,7 @@ from predzoo.data.dataset import CacheDataset, make_loader
 from predzoo.errors import PredzooError
 from predzoo.model.predictor import Predictor
 from predzoo.reports.plots import plot_learning_curves
-from predzoo.seeding import step_generator
+from predzoo.seeding import deterministic_kernels, step_generator
 from predzoo.training.config import RunConfig
 from predzoo.training.tensorboard import open_event_log
 
@@ -90,6 +90,25 @@ def validate(
 
 
 def train(
+    run: RunConfig,
+    train_cache: str | Path,
+    val_cache: str | Path,
+    out_dir: str | Path,
+    *,
+    resume: bool = False,
+    device: str | torch.device = "cpu",
+    on_event: Callable[[Event], None] | None = None,
+) -> TrainResult:
+    """Train ``run`` on ``train_cache``, validate on ``val_cache`` each epoch, write under ``out_dir``.
+
+    On the CPU with torch's deterministic kernels (:func:`~predzoo.seeding.deterministic_kernels`), so a
+    run gives the same bits alone or beside other jobs; see :func:`_train` for what is written.
+    """
+    with deterministic_kernels(device):
+        return _train(run, train_cache, val_cache, out_dir, resume=resume, device=device, on_event=on_event)
+
+
+def _train(
     run: RunConfig,
     train_cache: str | Path,
     val_cache: str | Path,

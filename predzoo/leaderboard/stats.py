@@ -1,0 +1,194 @@
+"""Intervals over seeds and paired comparisons between leaderboard rows.
+
+Two sources of noise sit under every number of a leaderboard: training (another seed, another model)
+and the test targets (another draw of scenes). A difference between two rows is trusted only when it
+survives both:
+
+- A **cell** is the mean over seeds ± the half-width of a 95 % Student-t interval over the seeds'
+  means (:func:`t_interval`); one seed has no interval.
+- A **comparison** of rows A and B on one metric is a two-level (hierarchical) bootstrap
+  (:func:`paired_bootstrap`): each replicate resamples A's seeds and B's seeds (independently: seed s
+  of A and seed s of B are unrelated models) and, once for both, the test targets (paired: both rows
+  are scored on the same targets, so the target-to-target spread, far larger than any gap between
+  models, cancels). The 2.5 and 97.5 percentiles of the replicates' difference of means are the 95 %
+  interval. Where a run has no per-target values (``per_target.npz``, finished by an older predzoo),
+  its seed mean stands in and only seeds are resampled.
+- A **verdict** on a claim "A < B" (or ">"): *holds* when the interval lies on the claim's side of zero,
+  *contradicted* when it lies on the other side, *inconclusive* when it contains zero, and also when a
+  row has a single seed: then the interval covers the targets only, not training noise, and says
+  nothing about the method (see :data:`MIN_SEEDS`).
+
+Each interval is a 95 % interval on its own (no correction for the number of comparisons): of twenty
+comparisons of equal rows, about one will look decided.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+HOLDS, CONTRADICTED, INCONCLUSIVE = "holds", "contradicted", "inconclusive"
+LEVEL = 0.95
+#: bootstrap replicates (the interval's ends move by about 0.01 standard errors between reruns)
+REPLICATES = 2000
+#: seeds a row needs on each side before a comparison may decide anything
+MIN_SEEDS = 2
+#: the bootstrap's own seed: the same data gives the same interval, so shards merge to the same bytes
+BOOTSTRAP_SEED = 20211108
+
+#: two-sided 97.5 % quantiles of Student's t by degrees of freedom
+_T975 = {
+    1: 12.7062,
+    2: 4.3027,
+    3: 3.1824,
+    4: 2.7764,
+    5: 2.5706,
+    6: 2.4469,
+    7: 2.3646,
+    8: 2.3060,
+    9: 2.2622,
+    10: 2.2281,
+    12: 2.1788,
+    15: 2.1314,
+    20: 2.0860,
+    30: 2.0423,
+    60: 2.0003,
+    120: 1.9799,
+}
+
+
+def t_quantile(df: int) -> float:
+    """t_{0.975, df}: exact from the table, linear in 1/df between its entries, 1.96 beyond 120."""
+    if df < 1:
+        raise ValueError(f"degrees of freedom must be at least 1, got {df}")
+    if df in _T975:
+        return _T975[df]
+    keys = sorted(_T975)
+    if df > keys[-1]:
+        lo, hi, qlo, qhi = keys[-1], math.inf, _T975[keys[-1]], 1.959964
+    else:
+        hi = next(k for k in keys if k > df)
+        lo = max(k for k in keys if k < df)
+        qlo, qhi = _T975[lo], _T975[hi]
+    w = (1 / lo - 1 / df) / (1 / lo - (0 if hi == math.inf else 1 / hi))
+    return qlo + w * (qhi - qlo)
+
+
+def t_interval(values: Sequence[float]) -> tuple[float, float, int]:
+    """(mean, half-width of the 95 % t-interval, n) of the seeds' values; half-width NaN for one seed."""
+    x = np.asarray(values, np.float64)
+    n = int(x.size)
+    if n == 0:
+        return math.nan, math.nan, 0
+    if n == 1:
+        return float(x[0]), math.nan, 1
+    return float(x.mean()), t_quantile(n - 1) * float(x.std(ddof=1)) / math.sqrt(n), n
+
+
+@dataclass(frozen=True)
+class Difference:
+    """mean(A) − mean(B) on one metric with its bootstrap interval."""
+
+    estimate: float
+    low: float
+    high: float
+    #: seeds of A and of B
+    seeds: tuple[int, int]
+    #: test targets the pairing used (0: seed means only, no per-target values)
+    targets: int
+
+    def side(self) -> int:
+        """+1 when the interval lies above zero, −1 below, 0 when it contains zero."""
+        return 1 if self.low > 0 else (-1 if self.high < 0 else 0)
+
+    def text(self, digits: int = 3) -> str:
+        return f"{self.estimate:+.{digits}f} [{self.low:+.{digits}f}, {self.high:+.{digits}f}]"
+
+
+def paired_bootstrap(
+    a: np.ndarray,
+    b: np.ndarray,
+    *,
+    replicates: int = REPLICATES,
+    level: float = LEVEL,
+    seed: int = BOOTSTRAP_SEED,
+) -> Difference:
+    """The bootstrap interval of mean(a) − mean(b) over seeds and (paired) targets.
+
+    :param a: (seeds of A, targets) per-target values; column j of ``a`` and ``b`` is the same target.
+    :param b: (seeds of B, targets).
+    """
+    a, b = np.atleast_2d(np.asarray(a, np.float64)), np.atleast_2d(np.asarray(b, np.float64))
+    if a.shape[1] != b.shape[1] or a.size == 0 or b.size == 0:
+        raise ValueError(
+            f"paired_bootstrap needs the same targets on both sides, got {a.shape} and {b.shape}"
+        )
+    sa, n = a.shape
+    sb = b.shape[0]
+    rng = np.random.default_rng(seed)
+    diffs = np.empty(replicates)
+    chunk = max(1, min(replicates, 2_000_000 // max(n, 1)))
+    for start in range(0, replicates, chunk):
+        m = min(chunk, replicates - start)
+        # the targets of each replicate, once for both rows (the pairing), as weights summing to 1
+        wt = rng.multinomial(n, np.full(n, 1.0 / n), size=m) / n if n > 1 else np.ones((m, 1))
+        wa = rng.multinomial(sa, np.full(sa, 1.0 / sa), size=m) / sa  # (m, sa)
+        wb = rng.multinomial(sb, np.full(sb, 1.0 / sb), size=m) / sb
+        # mean over resampled seeds of the mean over resampled targets, without (m, n) per row
+        diffs[start : start + m] = np.einsum("ms,sm->m", wa, a @ wt.T) - np.einsum("ms,sm->m", wb, b @ wt.T)
+    alpha = (1 - level) / 2
+    low, high = np.quantile(diffs, [alpha, 1 - alpha])
+    return Difference(float(a.mean() - b.mean()), float(low), float(high), (sa, sb), n if n > 1 else 0)
+
+
+def verdict(diff: Difference, expected: int) -> str:
+    """*holds* / *contradicted* / *inconclusive* for the claim sign(A − B) == ``expected`` (±1)."""
+    if min(diff.seeds) < MIN_SEEDS:
+        return INCONCLUSIVE
+    side = diff.side()
+    return INCONCLUSIVE if side == 0 else (HOLDS if side == expected else CONTRADICTED)
+
+
+def combine(verdicts: Sequence[str]) -> str:
+    """A claim made of several comparisons: holds if all hold, contradicted if any is."""
+    if verdicts and all(v == HOLDS for v in verdicts):
+        return HOLDS
+    return CONTRADICTED if CONTRADICTED in verdicts else INCONCLUSIVE
+
+
+#: one finished seed's per-target values: (tokens, metric → values), or ``None`` when not stored
+PerTarget = tuple[np.ndarray, Mapping[str, np.ndarray]] | None
+
+
+def aligned(
+    groups: Sequence[Sequence[PerTarget]], means: Sequence[Sequence[float]], metric: str
+) -> list[np.ndarray]:
+    """Each group's (seeds, targets) matrix of ``metric`` over the targets every seed of every group has.
+
+    Falls back to (seeds, 1) matrices of the seed means when any seed lacks per-target values (or the
+    groups share no target), so a comparison still resamples the seeds.
+    """
+    per = [list(g) for g in groups]
+    usable = all(p is not None and metric in p[1] for g in per for p in g) and all(per)
+    if usable:
+        common: set[str] | None = None
+        for g in per:
+            for p in g:
+                assert p is not None
+                toks = set(p[0].tolist())
+                common = toks if common is None else common & toks
+        order = sorted(common or ())
+        if order:
+            out = []
+            for g in per:
+                rows = []
+                for p in g:
+                    assert p is not None
+                    where = {t: i for i, t in enumerate(p[0].tolist())}
+                    rows.append(np.asarray(p[1][metric], np.float64)[[where[t] for t in order]])
+                out.append(np.stack(rows))
+            return out
+    return [np.asarray(m, np.float64).reshape(-1, 1) for m in means]

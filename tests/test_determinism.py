@@ -1,0 +1,93 @@
+"""The same seed gives the same bits alone, beside other jobs, and with any ``--jobs``.
+
+Two causes were found (``predzoo/seeding.py``, ``predzoo/leaderboard/runner.py``):
+
+- under load: the backward of ``h[idx]`` is ``index_put_(accumulate=True)``, which with two threads adds
+  into the gradient with atomic float adds in whatever order the threads are scheduled. The trainer
+  runs with torch's deterministic CPU kernels, which take the serial loop.
+- ``--jobs``: each worker used ``cpu_count // jobs`` threads, and the thread count changes how gemm and
+  reductions split their sums. Workers now use ``--cpus-per-run`` threads whatever ``--jobs`` is.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import pytest
+import torch
+
+from predzoo.leaderboard.plan import DataSpec, Plan
+from predzoo.leaderboard.runner import Runner
+from predzoo.seeding import deterministic_kernels
+from predzoo.training import trainer
+
+
+@pytest.fixture
+def two_threads():
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    yield
+    torch.set_num_threads(before)
+
+
+def _index_backward(idx: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
+    """The gradient of ``x[idx]``: what the encoder's and decoders' gathers run in every backward pass."""
+    x = torch.zeros(32, grad.shape[1], requires_grad=True)
+    x[idx].backward(grad)
+    assert x.grad is not None
+    return x.grad
+
+
+def _busy(stop: threading.Event) -> None:
+    """Load on the cores (the GIL is released inside torch ops), so the two threads interleave."""
+    a = torch.randn(256, 256)
+    while not stop.is_set():
+        a @ a
+
+
+def test_the_backward_of_indexing_is_bitwise_reproducible_under_load(two_threads):
+    g = torch.Generator().manual_seed(0)
+    # a batch's worth of gathers: 14,908 rows (the size that differed in a real run) onto 32 targets
+    idx = torch.randint(0, 32, (14_908,), generator=g)
+    grad = torch.randn(14_908, 32, generator=g)
+    stop = threading.Event()
+    load = threading.Thread(target=_busy, args=(stop,), daemon=True)
+    load.start()
+    try:
+        with deterministic_kernels("cpu"):
+            ref = _index_backward(idx, grad)
+            same = [torch.equal(_index_backward(idx, grad), ref) for _ in range(30)]
+    finally:
+        stop.set()
+        load.join()
+    assert all(same), f"{same.count(False)} of 30 gradients differ from the first"
+    # and it is the sum the serial loop gives, in index order
+    expected = torch.zeros(32, 32, dtype=torch.float64).index_add_(0, idx, grad.double())
+    assert torch.allclose(ref.double(), expected, atol=1e-4)
+
+
+def test_train_runs_with_deterministic_kernels_and_restores_the_setting(monkeypatch):
+    seen = {}
+
+    def fake(*args, **kwargs):
+        seen["inside"] = torch.are_deterministic_algorithms_enabled()
+        return "done"
+
+    monkeypatch.setattr(trainer, "_train", fake)
+    before = torch.are_deterministic_algorithms_enabled()
+    assert trainer.train(None, "a", "b", "c") == "done"  # type: ignore[arg-type]
+    assert seen["inside"] is True
+    assert torch.are_deterministic_algorithms_enabled() == before
+    with deterministic_kernels("cuda"):  # CUDA keeps its own (faster) kernels
+        assert torch.are_deterministic_algorithms_enabled() == before
+
+
+def test_worker_threads_do_not_depend_on_jobs_or_the_environment(monkeypatch, tmp_path):
+    plan = Plan((), (), DataSpec("d", "v", "a", "b", "c"), "tiny", (0,), {}, "")
+    monkeypatch.setenv("OMP_NUM_THREADS", "7")
+    counts = {
+        (jobs, cpus): Runner(plan, tmp_path, {}, jobs=jobs, cpus_per_run=cpus)._threads()
+        for jobs in (1, 2, 4)
+        for cpus in (1, 2)
+    }
+    assert counts == {(jobs, cpus): cpus for jobs, cpus in counts}

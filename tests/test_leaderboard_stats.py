@@ -1,0 +1,121 @@
+"""The leaderboard's statistics on synthetic data with known answers: t-intervals, the paired bootstrap
+(its coverage, its pairing, its seed level), verdicts, and the per-target file it reads."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from predzoo.evaluation.per_target import load_per_target, save_per_target
+from predzoo.leaderboard.stats import (
+    CONTRADICTED,
+    HOLDS,
+    INCONCLUSIVE,
+    aligned,
+    combine,
+    paired_bootstrap,
+    t_interval,
+    t_quantile,
+    verdict,
+)
+
+
+def test_t_quantile_and_interval():
+    assert t_quantile(2) == pytest.approx(4.3027)
+    assert t_quantile(25) == pytest.approx(2.0595, abs=2e-3)  # table: 2.0595
+    assert t_quantile(10_000) == pytest.approx(1.9602, abs=1e-3)
+    mean, half, n = t_interval([1.0, 2.0, 3.0])
+    assert (mean, n) == (2.0, 3) and half == pytest.approx(4.3027 * 1.0 / np.sqrt(3))
+    assert np.isnan(t_interval([5.0])[1])
+    # coverage: 95 % of intervals from 3 normal seeds contain the true mean
+    rng = np.random.default_rng(1)
+    hits = 0
+    for _ in range(2000):
+        m, h, _ = t_interval(rng.normal(1.0, 0.3, 3))
+        hits += abs(m - 1.0) <= h
+    assert 0.93 < hits / 2000 < 0.97
+
+
+def synthetic(rng, seeds, delta, *, targets=300, seed_sd=0.0, target_sd=1.0, noise=0.05):
+    """Rows A and B on shared targets: B = A's difficulty + delta, each seed with its own offset."""
+    difficulty = rng.normal(0, target_sd, targets)
+    a = np.stack([difficulty + rng.normal(0, seed_sd) + rng.normal(0, noise, targets) for _ in range(seeds)])
+    b = np.stack(
+        [difficulty + delta + rng.normal(0, seed_sd) + rng.normal(0, noise, targets) for _ in range(seeds)]
+    )
+    return a, b
+
+
+def test_bootstrap_finds_a_known_difference_and_no_difference():
+    rng = np.random.default_rng(0)
+    a, b = synthetic(rng, 3, 0.1)
+    d = paired_bootstrap(b, a)
+    assert d.estimate == pytest.approx(b.mean() - a.mean())
+    assert d.low < 0.1 < d.high and d.low > 0 and d.side() == 1
+    assert verdict(d, +1) == HOLDS and verdict(d, -1) == CONTRADICTED
+    same = paired_bootstrap(*synthetic(rng, 3, 0.0))
+    assert same.low < 0 < same.high and verdict(same, +1) == INCONCLUSIVE
+    assert paired_bootstrap(b, a).low == d.low  # seeded: the same data gives the same interval
+
+
+def test_pairing_removes_the_spread_between_targets():
+    """The targets differ by 1.0 (sd) and the rows by 0.05: only a paired comparison sees it."""
+    rng = np.random.default_rng(2)
+    a, b = synthetic(rng, 3, 0.05, targets=500, target_sd=1.0, noise=0.02)
+    d = paired_bootstrap(b, a)
+    assert d.low > 0
+    # shuffling B's targets breaks the pairing: the interval then spans the target spread
+    unpaired = paired_bootstrap(b[:, rng.permutation(500)], a)
+    assert unpaired.high - unpaired.low > 5 * (d.high - d.low)
+
+
+def test_seed_noise_widens_the_interval():
+    """Seeds that differ more than the rows do (training noise) must keep the verdict open."""
+    rng = np.random.default_rng(3)
+    a, b = synthetic(rng, 3, 0.05, seed_sd=0.5, noise=0.01)
+    d = paired_bootstrap(b, a)
+    assert d.low < 0.05 < d.high and d.high - d.low > 0.3
+    # the same data with seeds averaged away looks decided: what a target-only bootstrap would say
+    one = paired_bootstrap(b.mean(0, keepdims=True), a.mean(0, keepdims=True))
+    assert one.high - one.low < 0.05
+
+
+def test_bootstrap_coverage_is_about_95_percent():
+    rng = np.random.default_rng(4)
+    hits, trials = 0, 150
+    for _ in range(trials):
+        a, b = synthetic(rng, 4, 0.2, targets=200, seed_sd=0.05, noise=0.2)
+        # the truth of this draw: delta plus the realised seed offsets average out in expectation
+        d = paired_bootstrap(b, a, replicates=400, seed=int(rng.integers(1 << 31)))
+        hits += d.low <= 0.2 <= d.high
+    # a percentile bootstrap with 4 seeds under-covers somewhat; it must not be wildly off
+    assert 0.8 <= hits / trials <= 1.0
+
+
+def test_verdicts_need_two_seeds_and_combine():
+    rng = np.random.default_rng(5)
+    a, b = synthetic(rng, 1, 1.0)
+    d = paired_bootstrap(b, a)
+    assert d.low > 0 and d.seeds == (1, 1) and verdict(d, +1) == INCONCLUSIVE
+    assert combine([HOLDS, HOLDS]) == HOLDS
+    assert combine([HOLDS, INCONCLUSIVE]) == INCONCLUSIVE
+    assert combine([HOLDS, CONTRADICTED]) == CONTRADICTED
+
+
+def test_aligned_pairs_targets_by_token_and_falls_back_to_seed_means():
+    t1 = np.array(["a", "b", "c"])
+    t2 = np.array(["c", "a", "b"])  # the same targets in another order
+    x = {"m": np.array([1.0, 2.0, 3.0])}
+    y = {"m": np.array([30.0, 10.0, 20.0])}
+    ma, mb = aligned([[(t1, x)], [(t2, y)]], [[2.0], [20.0]], "m")
+    assert ma.tolist() == [[1.0, 2.0, 3.0]] and mb.tolist() == [[10.0, 20.0, 30.0]]
+    ma, mb = aligned([[(t1, x), None], [(t2, y)]], [[2.0, 2.5], [20.0]], "m")
+    assert ma.tolist() == [[2.0], [2.5]] and mb.tolist() == [[20.0]]
+
+
+def test_per_target_file_round_trip(tmp_path):
+    path = save_per_target(tmp_path / "per_target.npz", ["x", "y"], {"minADE_10": np.array([1.5, 2.5])})
+    tokens, values = load_per_target(path)
+    assert tokens.tolist() == ["x", "y"] and values["minADE_10"].dtype == np.float32
+    assert values["minADE_10"].tolist() == [1.5, 2.5]
+    assert load_per_target(tmp_path / "missing.npz") is None
