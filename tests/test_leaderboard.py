@@ -7,11 +7,13 @@ runs once per module and the tests read its output.
 from __future__ import annotations
 
 import csv
+import importlib.util
 import io
 import json
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -31,6 +33,7 @@ from predzoo.leaderboard import (
     build_plan,
     findings,
     merge,
+    parse_shard,
     prepare_caches,
     run_leaderboard,
     write_report,
@@ -490,6 +493,62 @@ def test_cli_errors_and_dry_run(env, fixture_root, registry, tmp_path, capsys):
     assert "--budget paper" in capsys.readouterr().out
 
 
+def test_cli_rejects_a_bad_executor_address_shard_or_seed_count_before_any_work(
+    env, fixture_root, registry, tmp_path, capsys, monkeypatch
+):
+    out = tmp_path / "never"
+    base = ["leaderboard", "--registry", str(registry), "--dataroot", str(fixture_root), "--version", VERSION]
+    base += ["--splits", ",".join(SPLITS), "--out", str(out)]
+    for k in ("SLURM_ARRAY_TASK_ID", "SLURM_ARRAY_TASK_COUNT"):
+        monkeypatch.delenv(k, raising=False)
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cases = {
+        ("--executor", "raay"): "unknown executor 'raay' (known: process, ray); did you mean 'ray'?",
+        ("--shard", "auto"): "--shard auto: not a SLURM array task",
+        ("--seeds", "0"): "--seeds must be at least 1, got 0",
+        ("--cpus-per-run", "0"): "--cpus-per-run must be at least 1, got 0",
+        ("--ray-address", "127.0.0.1:1"): "--ray-address needs --executor ray",
+    }
+    if importlib.util.find_spec("ray") is not None:
+        cases[("--executor", "ray", "--ray-address", f"127.0.0.1:{port}")] = (
+            f"--ray-address 127.0.0.1:{port}: no Ray cluster answers there"
+        )
+        cases[("--executor", "ray", "--ray-address", "nohost")] = "--ray-address 'nohost': expected host:port"
+    for args, message in cases.items():
+        t0 = time.perf_counter()
+        assert main([*base, *args]) == 1, args
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1, (args, err)
+        assert time.perf_counter() - t0 < 10, args  # checked up front, not after a timeout
+    assert not out.exists()
+
+
+def test_shard_auto_reads_the_slurm_array_environment():
+    def env(task, count, low=None, step=None):
+        e = {"SLURM_ARRAY_TASK_ID": str(task), "SLURM_ARRAY_TASK_COUNT": str(count)}
+        if low is not None:
+            e["SLURM_ARRAY_TASK_MIN"] = str(low)
+        if step is not None:
+            e["SLURM_ARRAY_TASK_STEP"] = str(step)
+        return e
+
+    assert [parse_shard("auto", env(t, 4, 0)) for t in range(4)] == [(1, 4), (2, 4), (3, 4), (4, 4)]
+    assert [parse_shard("auto", env(t, 4, 1)) for t in range(1, 5)] == [(1, 4), (2, 4), (3, 4), (4, 4)]
+    assert parse_shard("auto", env(6, 4, 0, 2)) == (4, 4)  # --array=0-6:2
+    assert parse_shard("auto", env(0, 1)) == (1, 1)
+    assert parse_shard("2/3", {}) == (2, 3)
+    for bad, message in (
+        ({}, "not a SLURM array task"),
+        (env(5, 4, 0), "not one of the 4 tasks"),
+        (env(3, 4, 0, 2), "not one of the 4 tasks"),
+        (env("x", 4), "are not numbers"),
+    ):
+        with pytest.raises(PredzooError, match=message):
+            parse_shard("auto", bad)
+
+
 def test_live_view_shows_each_state(data, registry, env):
     plan = tiny_plan(data, registry)
     records = [RunRecord.of(r, None) for r in plan.runs]
@@ -507,3 +566,50 @@ def test_live_view_shows_each_state(data, registry, env):
     assert "minADE_10 1.234" in text and "1:01" in text and "evaluating" in text and "queued" in text
     assert "unknown decoder 'nosuch'" in text
     assert "1 done · 1 failed · 1 training · 1 evaluating · 1 queued" in text
+
+
+# ------------------------------------------------------------------------------------------ Ray
+
+
+def test_ray_executor_gives_the_process_pools_numbers_reuses_and_reports_failures(
+    full, data, registry, caches, tmp_path
+):
+    """A local Ray of 2 CPUs: the same metrics bit for bit, the same failures, finished runs reused."""
+    pytest.importorskip("ray")
+    from predzoo.leaderboard.ray_executor import RayExecutor
+
+    _, pool_records, _, _ = full
+    out = tmp_path / "ray"
+    t0 = time.perf_counter()
+    records = run_leaderboard(
+        tiny_plan(data, registry),
+        out,
+        jobs=2,
+        caches=caches,
+        console=quiet(),
+        live=False,
+        executor=RayExecutor(None, cpus_per_run=1, num_cpus=2),
+    )
+    print(f"tiny leaderboard on Ray: {time.perf_counter() - t0:.1f} s")
+    pool = {r.key: r for r in pool_records}
+    assert [r.key for r in records] == [r.key for r in pool_records]
+    for rec in records:
+        assert rec.state == pool[rec.key].state, rec.name
+        if rec.state == "done":
+            assert rec.metrics == pool[rec.key].metrics, rec.name  # deterministic: bit for bit
+            assert (Path(rec.run_dir) / "per_target.npz").is_file()
+            assert (Path(rec.run_dir) / "events.jsonl").is_file()
+    broken = next(r for r in records if r.name == "gat2-broken-seed0")
+    assert "must match the size" in broken.error
+    assert "Traceback" in (out / "runs" / broken.folder / "worker.log").read_text()
+    # a rerun trains nothing that finished (only the failed run is tried again)
+    again = run_leaderboard(
+        tiny_plan(data, registry),
+        out,
+        caches=caches,
+        console=quiet(),
+        live=False,
+        executor=RayExecutor(None, num_cpus=2),
+    )
+    assert all(r.reused for r in again if r.state == "done")
+    assert {r.name for r in again if r.state == "failed"} == {r.name for r in records if r.state == "failed"}
