@@ -232,6 +232,16 @@ def test_tiny_leaderboard_writes_tables_equal_to_each_runs_metrics(full):
         values = {r["Model"]: parse_cell(r[m]) for r in md if parse_cell(r[m])[0] is not None}
         best = (max if m in DIVERSITY_METRICS else min)(v for v, _, _ in values.values())
         assert all(bold == (v == best) for v, bold, _ in values.values()), m
+    # each row against the full model (gat2 + pgp); one seed a row: shown, never decided
+    comps = json.loads((out / "comparisons.json").read_text())["tables"]
+    (suc,) = comps["encoder_ablation"]
+    cell = suc["metrics"]["minADE_10"]
+    suc_m, full_m = run_metrics(out, "suc-pgp"), run_metrics(out, "gat2-pgp")
+    assert cell["estimate"] == pytest.approx(suc_m["minADE_10"] - full_m["minADE_10"], abs=1e-5)
+    assert cell["low"] <= cell["estimate"] <= cell["high"] and cell["seeds"] == [1, 1]
+    assert cell["targets"] > 0 and cell["verdict"] is None  # the paper gives gat2's minADE_10 no value here
+    assert suc["metrics"]["minADE_5"]["verdict"] == INCONCLUSIVE  # paper: 1.35 vs 1.31, but one seed
+    assert "Difference from the full model (gat2 + pgp)" in (out / "leaderboard.md").read_text()
     print(f"tiny leaderboard: {seconds:.1f} s")
 
 

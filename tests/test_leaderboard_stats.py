@@ -1,5 +1,5 @@
-"""The leaderboard's statistics on synthetic data with known answers: t-intervals, the paired bootstrap
-(its coverage, its pairing, its seed level), verdicts, and the per-target file it reads."""
+"""The leaderboard's statistics on synthetic data with known answers: t-intervals, the paired interval
+(its coverage with few seeds, its pairing, its seed level), verdicts, and the per-target file it reads."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from predzoo.leaderboard.stats import (
     INCONCLUSIVE,
     aligned,
     combine,
-    paired_bootstrap,
+    paired_interval,
     t_interval,
     t_quantile,
     verdict,
@@ -49,23 +49,23 @@ def synthetic(rng, seeds, delta, *, targets=300, seed_sd=0.0, target_sd=1.0, noi
 def test_bootstrap_finds_a_known_difference_and_no_difference():
     rng = np.random.default_rng(0)
     a, b = synthetic(rng, 3, 0.1)
-    d = paired_bootstrap(b, a)
+    d = paired_interval(b, a)
     assert d.estimate == pytest.approx(b.mean() - a.mean())
     assert d.low < 0.1 < d.high and d.low > 0 and d.side() == 1
     assert verdict(d, +1) == HOLDS and verdict(d, -1) == CONTRADICTED
-    same = paired_bootstrap(*synthetic(rng, 3, 0.0))
+    same = paired_interval(*synthetic(rng, 3, 0.0))
     assert same.low < 0 < same.high and verdict(same, +1) == INCONCLUSIVE
-    assert paired_bootstrap(b, a).low == d.low  # seeded: the same data gives the same interval
+    assert paired_interval(b, a).low == d.low  # a function of the data alone: shards merge to the same bytes
 
 
 def test_pairing_removes_the_spread_between_targets():
     """The targets differ by 1.0 (sd) and the rows by 0.05: only a paired comparison sees it."""
     rng = np.random.default_rng(2)
     a, b = synthetic(rng, 3, 0.05, targets=500, target_sd=1.0, noise=0.02)
-    d = paired_bootstrap(b, a)
+    d = paired_interval(b, a)
     assert d.low > 0
     # shuffling B's targets breaks the pairing: the interval then spans the target spread
-    unpaired = paired_bootstrap(b[:, rng.permutation(500)], a)
+    unpaired = paired_interval(b[:, rng.permutation(500)], a)
     assert unpaired.high - unpaired.low > 5 * (d.high - d.low)
 
 
@@ -73,29 +73,29 @@ def test_seed_noise_widens_the_interval():
     """Seeds that differ more than the rows do (training noise) must keep the verdict open."""
     rng = np.random.default_rng(3)
     a, b = synthetic(rng, 3, 0.05, seed_sd=0.5, noise=0.01)
-    d = paired_bootstrap(b, a)
+    d = paired_interval(b, a)
     assert d.low < 0.05 < d.high and d.high - d.low > 0.3
     # the same data with seeds averaged away looks decided: what a target-only bootstrap would say
-    one = paired_bootstrap(b.mean(0, keepdims=True), a.mean(0, keepdims=True))
+    one = paired_interval(b.mean(0, keepdims=True), a.mean(0, keepdims=True))
     assert one.high - one.low < 0.05
 
 
-def test_bootstrap_coverage_is_about_95_percent():
-    rng = np.random.default_rng(4)
-    hits, trials = 0, 150
+@pytest.mark.parametrize("seeds", [2, 3])
+def test_coverage_is_95_percent_with_two_or_three_seeds(seeds):
+    """Known truth: the rows differ by 0.2 in expectation over training noise and target draws."""
+    rng = np.random.default_rng(4 + seeds)
+    hits, trials = 0, 1000
     for _ in range(trials):
-        a, b = synthetic(rng, 4, 0.2, targets=200, seed_sd=0.05, noise=0.2)
-        # the truth of this draw: delta plus the realised seed offsets average out in expectation
-        d = paired_bootstrap(b, a, replicates=400, seed=int(rng.integers(1 << 31)))
+        a, b = synthetic(rng, seeds, 0.2, targets=200, seed_sd=0.1, target_sd=1.0, noise=0.3)
+        d = paired_interval(b, a)
         hits += d.low <= 0.2 <= d.high
-    # a percentile bootstrap with 4 seeds under-covers somewhat; it must not be wildly off
-    assert 0.8 <= hits / trials <= 1.0
+    assert 0.93 <= hits / trials <= 0.99, hits / trials
 
 
 def test_verdicts_need_two_seeds_and_combine():
     rng = np.random.default_rng(5)
     a, b = synthetic(rng, 1, 1.0)
-    d = paired_bootstrap(b, a)
+    d = paired_interval(b, a)
     assert d.low > 0 and d.seeds == (1, 1) and verdict(d, +1) == INCONCLUSIVE
     assert combine([HOLDS, HOLDS]) == HOLDS
     assert combine([HOLDS, INCONCLUSIVE]) == INCONCLUSIVE

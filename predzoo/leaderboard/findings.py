@@ -1,7 +1,7 @@
 """The paper's qualitative findings, checked against the numbers a leaderboard measured.
 
 Each finding is a claim about the sign of a difference between rows ("Traversals + LV goes off-road
-less than LV only"). It is judged by the paired bootstrap of :mod:`~predzoo.leaderboard.stats` over
+less than LV only"). It is judged by the paired interval of :mod:`~predzoo.leaderboard.stats` over
 seeds and test targets: **holds** when the 95 % interval of the difference lies on the paper's side of
 zero, **contradicted** when it lies on the other side, **inconclusive** when it contains zero (or a row
 has fewer than :data:`~predzoo.leaderboard.stats.MIN_SEEDS` seeds), **not measured** when a run it
@@ -29,7 +29,7 @@ from predzoo.leaderboard.stats import (
     PerTarget,
     aligned,
     combine,
-    paired_bootstrap,
+    paired_interval,
     verdict,
 )
 
@@ -64,7 +64,7 @@ def _label(c: Combo) -> str:
 
 
 def compare(results: Results, targets: Targets, a: Combo, b: Combo, metric: str) -> Difference:
-    """The paired bootstrap interval of ``metric``'s mean(a) − mean(b) (see :mod:`~predzoo.leaderboard.stats`)."""
+    """The paired 95 % interval of ``metric``'s mean(a) − mean(b) (see :mod:`~predzoo.leaderboard.stats`)."""
     groups, means = [], []
     for c in (a, b):
         runs = list(results.get(c, ()))
@@ -75,7 +75,7 @@ def compare(results: Results, targets: Targets, a: Combo, b: Combo, metric: str)
         groups.append([per[i] for i in keep])
         means.append([runs[i][metric] for i in keep])
     ma, mb = aligned(groups, means, metric)
-    return paired_bootstrap(ma, mb)
+    return paired_interval(ma, mb)
 
 
 class _Numbers:
@@ -131,7 +131,7 @@ def findings(
 
     :param results: (encoder preset, decoder preset) → the metrics of each finished seed.
     :param decoder_plugins: decoder preset → its plugin name (default: the preset name).
-    :param targets: the same combinations → each seed's per-target values, for the paired bootstrap
+    :param targets: the same combinations → each seed's per-target values, for the paired interval
         (without them, seed means are compared).
     """
     n = _Numbers(results, decoder_plugins or {}, targets or {})

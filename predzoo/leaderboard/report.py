@@ -5,7 +5,7 @@ Written into ``--out``::
     leaderboard.md            every table, the paper's findings checked, failed runs, every run
     tables/<table>.md|.csv    one file each per table (no paths or timings, so shards merge to the same bytes)
     plots/<table>.png         bar charts of each table's columns (95 % intervals over seeds as error bars)
-    plots/<table>-vs-full.png each row's difference from the full model, with its bootstrap interval
+    plots/<table>-vs-full.png each row's difference from the full model, with its 95 % interval
     findings.json             the findings, machine-readable
     comparisons.json          each row minus the full model, per metric: estimate, interval, verdict
     runs.json                 the plan and every run's record (written by the runner, rewritten here)
@@ -15,7 +15,7 @@ interval (just the mean for one seed), then the paper's value in brackets where 
 best value of each column is **bold** (lowest, except the diversity columns, where the highest is). CSV
 carries full precision: ``<metric>`` (mean), ``<metric>_std`` and ``<metric>_ci95`` (blank for one seed)
 and ``<metric>_paper``. Every row is also compared with the full model (``gat2`` + ``pgp``) by the paired
-bootstrap of :mod:`~predzoo.leaderboard.stats`, and where the paper has both values the verdict says
+interval of :mod:`~predzoo.leaderboard.stats` (seeds and paired test targets), and where the paper has both values the verdict says
 whether the paper's sign of the difference holds on this data.
 """
 
@@ -243,7 +243,7 @@ def comparisons(
 ) -> list[dict[str, Any]]:
     """Each measured row minus the full model (:data:`~predzoo.leaderboard.plan.FULL_MODEL`), per metric.
 
-    Per metric: the estimate and 95 % interval of the paired bootstrap, the seeds and paired targets it
+    Per metric: the estimate and 95 % interval (:func:`~predzoo.leaderboard.stats.paired_interval`), the seeds and paired targets it
     used, the paper's difference (where the paper has both values) and the verdict on its sign.
     """
     full = next((r for r in rows if not r.baseline and r.row.combo == FULL_MODEL and r.metrics), None)
@@ -357,8 +357,8 @@ def write_report(
             all_comparisons[table.name] = comps
             full = " + ".join(FULL_MODEL)
             section += (
-                f"\nDifference from the full model ({full}), row − full, mean and 95 % interval of the "
-                "paired bootstrap over seeds and test targets; ✓ / ✗ / ?: the paper's sign of the "
+                f"\nDifference from the full model ({full}), row − full: mean and 95 % interval "
+                "over seeds and paired test targets (training noise and test-target sampling); ✓ / ✗ / ?: the paper's sign of the "
                 "difference (in brackets) holds / is contradicted / is inconclusive here"
                 f" (inconclusive whenever a row has fewer than {MIN_SEEDS} seeds).\n\n"
                 f"{comparison_markdown(table, comps)}\n"

@@ -6,13 +6,17 @@ survives both:
 
 - A **cell** is the mean over seeds ± the half-width of a 95 % Student-t interval over the seeds'
   means (:func:`t_interval`); one seed has no interval.
-- A **comparison** of rows A and B on one metric is a two-level (hierarchical) bootstrap
-  (:func:`paired_bootstrap`): each replicate resamples A's seeds and B's seeds (independently: seed s
-  of A and seed s of B are unrelated models) and, once for both, the test targets (paired: both rows
-  are scored on the same targets, so the target-to-target spread, far larger than any gap between
-  models, cancels). The 2.5 and 97.5 percentiles of the replicates' difference of means are the 95 %
-  interval. Where a run has no per-target values (``per_target.npz``, finished by an older predzoo),
-  its seed mean stands in and only seeds are resampled.
+- A **comparison** of rows A and B on one metric (:func:`paired_interval`) adds the two variances of
+  the difference of the means: training noise, from the spread of each row's seed means
+  (s²_A / S_A + s²_B / S_B: seed s of A and seed s of B are unrelated models), and test-target
+  sampling, from the spread over targets of the paired per-target difference of the seed-averaged
+  rows (var(d_t) / N: both rows are scored on the same targets, so the target-to-target spread, far
+  larger than any gap between models, cancels). The 95 % interval is Student-t with the
+  Welch–Satterthwaite degrees of freedom of that sum — with 2 or 3 seeds a handful, so the interval
+  is as wide as so few seeds warrant. (A percentile bootstrap over seeds, tried first, covered far
+  less than 95 % with 2–3 seeds: resampling three values cannot see how far a fourth might fall.)
+  Where a run has no per-target values (``per_target.npz``, finished by an older predzoo), its seed
+  mean stands in and the target term is left out.
 - A **verdict** on a claim "A < B" (or ">"): *holds* when the interval lies on the claim's side of zero,
   *contradicted* when it lies on the other side, *inconclusive* when it contains zero, and also when a
   row has a single seed: then the interval covers the targets only, not training noise, and says
@@ -32,12 +36,8 @@ import numpy as np
 
 HOLDS, CONTRADICTED, INCONCLUSIVE = "holds", "contradicted", "inconclusive"
 LEVEL = 0.95
-#: bootstrap replicates (the interval's ends move by about 0.01 standard errors between reruns)
-REPLICATES = 2000
 #: seeds a row needs on each side before a comparison may decide anything
 MIN_SEEDS = 2
-#: the bootstrap's own seed: the same data gives the same interval, so shards merge to the same bytes
-BOOTSTRAP_SEED = 20211108
 
 #: two-sided 97.5 % quantiles of Student's t by degrees of freedom
 _T975 = {
@@ -60,8 +60,9 @@ _T975 = {
 }
 
 
-def t_quantile(df: int) -> float:
-    """t_{0.975, df}: exact from the table, linear in 1/df between its entries, 1.96 beyond 120."""
+def t_quantile(df: float) -> float:
+    """t_{0.975, df}: exact from the table, linear in 1/df between its entries (and for fractional
+    Welch–Satterthwaite df), 1.96 beyond 120."""
     if df < 1:
         raise ValueError(f"degrees of freedom must be at least 1, got {df}")
     if df in _T975:
@@ -90,7 +91,7 @@ def t_interval(values: Sequence[float]) -> tuple[float, float, int]:
 
 @dataclass(frozen=True)
 class Difference:
-    """mean(A) − mean(B) on one metric with its bootstrap interval."""
+    """mean(A) − mean(B) on one metric with its 95 % interval."""
 
     estimate: float
     low: float
@@ -108,40 +109,35 @@ class Difference:
         return f"{self.estimate:+.{digits}f} [{self.low:+.{digits}f}, {self.high:+.{digits}f}]"
 
 
-def paired_bootstrap(
-    a: np.ndarray,
-    b: np.ndarray,
-    *,
-    replicates: int = REPLICATES,
-    level: float = LEVEL,
-    seed: int = BOOTSTRAP_SEED,
-) -> Difference:
-    """The bootstrap interval of mean(a) − mean(b) over seeds and (paired) targets.
+def paired_interval(a: np.ndarray, b: np.ndarray, *, level: float = LEVEL) -> Difference:
+    """The 95 % interval of mean(a) − mean(b) over seeds and (paired) targets (see the module docstring).
 
     :param a: (seeds of A, targets) per-target values; column j of ``a`` and ``b`` is the same target.
     :param b: (seeds of B, targets).
     """
+    if level != LEVEL:
+        raise ValueError(f"only the {LEVEL:.0%} interval is tabulated")
     a, b = np.atleast_2d(np.asarray(a, np.float64)), np.atleast_2d(np.asarray(b, np.float64))
     if a.shape[1] != b.shape[1] or a.size == 0 or b.size == 0:
         raise ValueError(
-            f"paired_bootstrap needs the same targets on both sides, got {a.shape} and {b.shape}"
+            f"a paired comparison needs the same targets on both sides, got {a.shape} and {b.shape}"
         )
-    sa, n = a.shape
-    sb = b.shape[0]
-    rng = np.random.default_rng(seed)
-    diffs = np.empty(replicates)
-    chunk = max(1, min(replicates, 2_000_000 // max(n, 1)))
-    for start in range(0, replicates, chunk):
-        m = min(chunk, replicates - start)
-        # the targets of each replicate, once for both rows (the pairing), as weights summing to 1
-        wt = rng.multinomial(n, np.full(n, 1.0 / n), size=m) / n if n > 1 else np.ones((m, 1))
-        wa = rng.multinomial(sa, np.full(sa, 1.0 / sa), size=m) / sa  # (m, sa)
-        wb = rng.multinomial(sb, np.full(sb, 1.0 / sb), size=m) / sb
-        # mean over resampled seeds of the mean over resampled targets, without (m, n) per row
-        diffs[start : start + m] = np.einsum("ms,sm->m", wa, a @ wt.T) - np.einsum("ms,sm->m", wb, b @ wt.T)
-    alpha = (1 - level) / 2
-    low, high = np.quantile(diffs, [alpha, 1 - alpha])
-    return Difference(float(a.mean() - b.mean()), float(low), float(high), (sa, sb), n if n > 1 else 0)
+    (sa, n), sb = a.shape, b.shape[0]
+    parts: list[tuple[float, float]] = []  # (variance of the estimate, its degrees of freedom)
+    for x, s in ((a, sa), (b, sb)):
+        if s > 1:
+            parts.append((float(x.mean(1).var(ddof=1)) / s, s - 1.0))
+    if n > 1:
+        d = a.mean(0) - b.mean(0)
+        parts.append((float(d.var(ddof=1)) / n, n - 1.0))
+    var = sum(v for v, _ in parts)
+    est = float(a.mean() - b.mean())
+    if var <= 0:  # identical rows, or one value a side: no spread to measure
+        half = 0.0 if parts else math.inf
+    else:
+        df = var**2 / sum(v**2 / k for v, k in parts if v > 0)
+        half = t_quantile(max(1.0, df)) * math.sqrt(var)
+    return Difference(est, est - half, est + half, (sa, sb), n if n > 1 else 0)
 
 
 def verdict(diff: Difference, expected: int) -> str:
