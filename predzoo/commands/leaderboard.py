@@ -61,7 +61,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="training budget: tiny (smoke test), quick (2 CPU cores), full (workstation), "
         "paper (the paper's schedule, for real nuScenes on a GPU); default quick",
     )
-    p.add_argument("--seeds", type=int, default=1, help="seeds per combination; tables show mean ± std")
+    p.add_argument(
+        "--seeds",
+        type=int,
+        default=1,
+        help="seeds per combination; cells show mean ± 95 % interval, and comparisons decide only with 2 or more",
+    )
     p.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
     p.add_argument(
         "--jobs",
