@@ -65,7 +65,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--seeds",
         type=int,
         default=1,
-        help="seeds per combination; cells show mean ± 95 % interval, and comparisons decide only with 2 or more",
+        help="seeds per combination; cells show mean ± 95 %% interval, and comparisons decide only with 2 or more",
     )
     p.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
     p.add_argument(
