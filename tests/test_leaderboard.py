@@ -7,16 +7,19 @@ runs once per module and the tests read its output.
 from __future__ import annotations
 
 import csv
+import importlib.util
 import io
 import json
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from rich.console import Console
 
@@ -30,11 +33,12 @@ from predzoo.leaderboard import (
     build_plan,
     findings,
     merge,
+    parse_shard,
     prepare_caches,
     run_leaderboard,
     write_report,
 )
-from predzoo.leaderboard.findings import DOES_NOT_HOLD, HOLDS, NOT_MEASURED
+from predzoo.leaderboard.findings import CONTRADICTED, HOLDS, INCONCLUSIVE, NOT_MEASURED
 from predzoo.leaderboard.plan import (
     COMPARISON_TABLE,
     DIVERSITY_METRICS,
@@ -105,11 +109,10 @@ UNKNOWN = LeaderboardRow(table="decoder_ablation", encoder="gat2", decoder="nosu
 
 @pytest.fixture(scope="module")
 def env(tmp_path_factory):
-    """Caches under a private PREDZOO_HOME, one thread per worker (reproducible), built-in plugins only."""
+    """Caches under a private PREDZOO_HOME, built-in plugins only (workers use --cpus-per-run threads: 1)."""
     home = tmp_path_factory.mktemp("home")
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("PREDZOO_HOME", str(home))
-        mp.setenv("OMP_NUM_THREADS", "1")
         mp.setenv("PREDZOO_DISABLE_PLUGIN_AUTOLOAD", "1")
         yield home
 
@@ -229,6 +232,16 @@ def test_tiny_leaderboard_writes_tables_equal_to_each_runs_metrics(full):
         values = {r["Model"]: parse_cell(r[m]) for r in md if parse_cell(r[m])[0] is not None}
         best = (max if m in DIVERSITY_METRICS else min)(v for v, _, _ in values.values())
         assert all(bold == (v == best) for v, bold, _ in values.values()), m
+    # each row against the full model (gat2 + pgp); one seed a row: shown, never decided
+    comps = json.loads((out / "comparisons.json").read_text())["tables"]
+    (suc,) = comps["encoder_ablation"]
+    cell = suc["metrics"]["minADE_10"]
+    suc_m, full_m = run_metrics(out, "suc-pgp"), run_metrics(out, "gat2-pgp")
+    assert cell["estimate"] == pytest.approx(suc_m["minADE_10"] - full_m["minADE_10"], abs=1e-5)
+    assert cell["low"] <= cell["estimate"] <= cell["high"] and cell["seeds"] == [1, 1]
+    assert cell["targets"] > 0 and cell["verdict"] is None  # the paper gives gat2's minADE_10 no value here
+    assert suc["metrics"]["minADE_5"]["verdict"] == INCONCLUSIVE  # paper: 1.35 vs 1.31, but one seed
+    assert "Difference from the full model (gat2 + pgp)" in (out / "leaderboard.md").read_text()
     print(f"tiny leaderboard: {seconds:.1f} s")
 
 
@@ -257,12 +270,11 @@ def test_a_failing_combination_is_reported_with_its_error_and_the_others_finish(
 
 
 def expected_findings(out: Path) -> dict[str, str]:
-    """What the findings must say, from the runs' metrics.json alone."""
-    pgp, lv = run_metrics(out, "gat2-pgp"), run_metrics(out, "gat2-lv_only")
+    """What the findings must say: one seed per row, so no comparison may decide (training noise unmeasured)."""
     return {
         # traversal-conditioned: pgp; others measured: lv_only (the broken MTP failed)
-        "offroad": HOLDS if pgp["OffRoadRate"] < lv["OffRoadRate"] else DOES_NOT_HOLD,
-        "lanes": HOLDS if pgp["lanes_10"] > lv["lanes_10"] else DOES_NOT_HOLD,
+        "offroad": INCONCLUSIVE,
+        "lanes": INCONCLUSIVE,
         "speed": NOT_MEASURED,  # no traversal_only row
         "encoder": NOT_MEASURED,  # no suc_prox, suc_prox_attn rows
     }
@@ -277,35 +289,61 @@ def test_findings_say_what_the_numbers_say(full):
         assert f"**{f['status']}** — {f['claim']}" in section
 
 
-def test_findings_holds_does_not_hold_and_not_measured():
-    def res(**values):
-        return [dict(values)]
+def test_findings_holds_contradicted_inconclusive_and_not_measured():
+    rng = np.random.default_rng(0)
+    tokens = np.array([f"t{i}" for i in range(400)])
+    spread = rng.normal(0, 1, 400)  # per-target difficulty, shared by every model (cancels when paired)
+
+    def res(seeds=3, noise=0.01, **means):
+        """Seeds of one combination: per-target values = mean + difficulty + small seed noise."""
+        out, per = [], []
+        for _ in range(seeds):
+            vals = {k: v + spread + rng.normal(0, noise, 400) for k, v in means.items()}
+            out.append({k: float(x.mean()) for k, x in vals.items()})
+            per.append((tokens, vals))
+        return out, per
+
+    def judge(spec, plugins=None):
+        made = {c: res(**kw) for c, kw in spec.items()}
+        results = {c: m for c, (m, _) in made.items()}
+        targets = {c: p for c, (_, p) in made.items()}
+        return {f.id: f for f in findings(results, plugins, targets)}
 
     good = {
-        ("gat2", "pgp"): res(OffRoadRate=0.03, lanes_10=1.4, var_speed_10=4.0),
-        ("gat2", "traversal_only"): res(OffRoadRate=0.04, var_speed_10=2.3),
-        ("gat2", "lv_only"): res(OffRoadRate=0.05, lanes_10=1.2),
-        ("gat2", "mtp"): res(OffRoadRate=0.08),
-        ("suc", "pgp"): res(minADE_10=1.03),
-        ("suc_prox", "pgp"): res(minADE_10=1.01),
-        ("suc_prox_attn", "pgp"): res(minADE_10=1.00),
+        ("gat2", "pgp"): dict(OffRoadRate=0.03, lanes_10=1.4, var_speed_10=4.0),
+        ("gat2", "traversal_only"): dict(OffRoadRate=0.04, var_speed_10=2.3),
+        ("gat2", "lv_only"): dict(OffRoadRate=0.05, lanes_10=1.2),
+        ("gat2", "mtp"): dict(OffRoadRate=0.08),
+        ("suc", "pgp"): dict(minADE_10=1.03),
+        ("suc_prox", "pgp"): dict(minADE_10=1.01),
+        ("suc_prox_attn", "pgp"): dict(minADE_10=1.00),
     }
-    assert {f.id: f.status for f in findings(good)} == dict.fromkeys(
+    found = judge(good)
+    assert {k: f.status for k, f in found.items()} == dict.fromkeys(
         ("offroad", "lanes", "speed", "encoder"), HOLDS
     )
+    est, lo, hi = found["lanes"].intervals["gat2+pgp − gat2+lv_only"]
+    assert lo < 0.2 < hi and est == pytest.approx(0.2, abs=0.01)
+    assert "400 paired targets" in found["lanes"].detail
     bad = {
         **good,
-        ("gat2", "traversal_only"): res(OffRoadRate=0.06, var_speed_10=5.0),  # above lv_only's 0.05
-        ("gat2", "lv_only"): res(OffRoadRate=0.05, lanes_10=1.4),  # a tie does not hold
-        ("suc_prox_attn", "pgp"): res(minADE_10=1.02),  # attention makes it worse
+        ("gat2", "traversal_only"): dict(OffRoadRate=0.06, var_speed_10=5.0),  # above lv_only's 0.05
+        ("gat2", "lv_only"): dict(OffRoadRate=0.05, lanes_10=1.6),
+        ("suc_prox_attn", "pgp"): dict(minADE_10=1.02),  # attention makes it worse
     }
-    assert {f.id: f.status for f in findings(bad)} == dict.fromkeys(
-        ("offroad", "lanes", "speed", "encoder"), DOES_NOT_HOLD
+    assert {k: f.status for k, f in judge(bad).items()} == dict.fromkeys(
+        ("offroad", "lanes", "speed", "encoder"), CONTRADICTED
     )
+    tie = {**good, ("gat2", "lv_only"): dict(OffRoadRate=0.05, lanes_10=1.4)}
+    assert judge(tie)["lanes"].status == INCONCLUSIVE
     assert all(f.status == NOT_MEASURED for f in findings({}))
+    # one seed a row: the interval covers the targets only; nothing is decided however far apart
+    one = {c: res(seeds=1, **kw) for c, kw in good.items()}
+    found = findings({c: m for c, (m, _) in one.items()}, None, {c: p for c, (_, p) in one.items()})
+    assert {f.status for f in found} == {INCONCLUSIVE}
     # decoders are recognised by plugin: a preset "trav" of traversal_only counts as traversal-conditioned
-    renamed = {("gat2", "trav"): res(OffRoadRate=0.01), ("gat2", "mtp"): res(OffRoadRate=0.02)}
-    (offroad,) = [f for f in findings(renamed, {"trav": "traversal_only"}) if f.id == "offroad"]
+    renamed = {("gat2", "trav"): dict(OffRoadRate=0.01), ("gat2", "mtp"): dict(OffRoadRate=0.02)}
+    offroad = judge(renamed, {"trav": "traversal_only"})["offroad"]
     assert offroad.status == HOLDS and "gat2+trav" in offroad.detail
 
 
@@ -465,6 +503,62 @@ def test_cli_errors_and_dry_run(env, fixture_root, registry, tmp_path, capsys):
     assert "--budget paper" in capsys.readouterr().out
 
 
+def test_cli_rejects_a_bad_executor_address_shard_or_seed_count_before_any_work(
+    env, fixture_root, registry, tmp_path, capsys, monkeypatch
+):
+    out = tmp_path / "never"
+    base = ["leaderboard", "--registry", str(registry), "--dataroot", str(fixture_root), "--version", VERSION]
+    base += ["--splits", ",".join(SPLITS), "--out", str(out)]
+    for k in ("SLURM_ARRAY_TASK_ID", "SLURM_ARRAY_TASK_COUNT"):
+        monkeypatch.delenv(k, raising=False)
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cases = {
+        ("--executor", "raay"): "unknown executor 'raay' (known: process, ray); did you mean 'ray'?",
+        ("--shard", "auto"): "--shard auto: not a SLURM array task",
+        ("--seeds", "0"): "--seeds must be at least 1, got 0",
+        ("--cpus-per-run", "0"): "--cpus-per-run must be at least 1, got 0",
+        ("--ray-address", "127.0.0.1:1"): "--ray-address needs --executor ray",
+    }
+    if importlib.util.find_spec("ray") is not None:
+        cases[("--executor", "ray", "--ray-address", f"127.0.0.1:{port}")] = (
+            f"--ray-address 127.0.0.1:{port}: no Ray cluster answers there"
+        )
+        cases[("--executor", "ray", "--ray-address", "nohost")] = "--ray-address 'nohost': expected host:port"
+    for args, message in cases.items():
+        t0 = time.perf_counter()
+        assert main([*base, *args]) == 1, args
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1, (args, err)
+        assert time.perf_counter() - t0 < 10, args  # checked up front, not after a timeout
+    assert not out.exists()
+
+
+def test_shard_auto_reads_the_slurm_array_environment():
+    def env(task, count, low=None, step=None):
+        e = {"SLURM_ARRAY_TASK_ID": str(task), "SLURM_ARRAY_TASK_COUNT": str(count)}
+        if low is not None:
+            e["SLURM_ARRAY_TASK_MIN"] = str(low)
+        if step is not None:
+            e["SLURM_ARRAY_TASK_STEP"] = str(step)
+        return e
+
+    assert [parse_shard("auto", env(t, 4, 0)) for t in range(4)] == [(1, 4), (2, 4), (3, 4), (4, 4)]
+    assert [parse_shard("auto", env(t, 4, 1)) for t in range(1, 5)] == [(1, 4), (2, 4), (3, 4), (4, 4)]
+    assert parse_shard("auto", env(6, 4, 0, 2)) == (4, 4)  # --array=0-6:2
+    assert parse_shard("auto", env(0, 1)) == (1, 1)
+    assert parse_shard("2/3", {}) == (2, 3)
+    for bad, message in (
+        ({}, "not a SLURM array task"),
+        (env(5, 4, 0), "not one of the 4 tasks"),
+        (env(3, 4, 0, 2), "not one of the 4 tasks"),
+        (env("x", 4), "are not numbers"),
+    ):
+        with pytest.raises(PredzooError, match=message):
+            parse_shard("auto", bad)
+
+
 def test_live_view_shows_each_state(data, registry, env):
     plan = tiny_plan(data, registry)
     records = [RunRecord.of(r, None) for r in plan.runs]
@@ -482,3 +576,50 @@ def test_live_view_shows_each_state(data, registry, env):
     assert "minADE_10 1.234" in text and "1:01" in text and "evaluating" in text and "queued" in text
     assert "unknown decoder 'nosuch'" in text
     assert "1 done · 1 failed · 1 training · 1 evaluating · 1 queued" in text
+
+
+# ------------------------------------------------------------------------------------------ Ray
+
+
+def test_ray_executor_gives_the_process_pools_numbers_reuses_and_reports_failures(
+    full, data, registry, caches, tmp_path
+):
+    """A local Ray of 2 CPUs: the same metrics bit for bit, the same failures, finished runs reused."""
+    pytest.importorskip("ray")
+    from predzoo.leaderboard.ray_executor import RayExecutor
+
+    _, pool_records, _, _ = full
+    out = tmp_path / "ray"
+    t0 = time.perf_counter()
+    records = run_leaderboard(
+        tiny_plan(data, registry),
+        out,
+        jobs=2,
+        caches=caches,
+        console=quiet(),
+        live=False,
+        executor=RayExecutor(None, cpus_per_run=1, num_cpus=2),
+    )
+    print(f"tiny leaderboard on Ray: {time.perf_counter() - t0:.1f} s")
+    pool = {r.key: r for r in pool_records}
+    assert [r.key for r in records] == [r.key for r in pool_records]
+    for rec in records:
+        assert rec.state == pool[rec.key].state, rec.name
+        if rec.state == "done":
+            assert rec.metrics == pool[rec.key].metrics, rec.name  # deterministic: bit for bit
+            assert (Path(rec.run_dir) / "per_target.npz").is_file()
+            assert (Path(rec.run_dir) / "events.jsonl").is_file()
+    broken = next(r for r in records if r.name == "gat2-broken-seed0")
+    assert "must match the size" in broken.error
+    assert "Traceback" in (out / "runs" / broken.folder / "worker.log").read_text()
+    # a rerun trains nothing that finished (only the failed run is tried again)
+    again = run_leaderboard(
+        tiny_plan(data, registry),
+        out,
+        caches=caches,
+        console=quiet(),
+        live=False,
+        executor=RayExecutor(None, num_cpus=2),
+    )
+    assert all(r.reused for r in again if r.state == "done")
+    assert {r.name for r in again if r.state == "failed"} == {r.name for r in records if r.state == "failed"}
