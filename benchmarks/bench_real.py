@@ -124,7 +124,22 @@ def measure(
     seed: int = 0,
 ) -> dict[str, float]:
     """Median milliseconds per component of one training step (``stage`` = ``pretrain``/``finetune``)
-    or of inference (``stage`` = ``inference``; adds ``per_sample``)."""
+    or of inference (``stage`` = ``inference``; adds ``per_sample``).
+
+    Under torch's deterministic CPU kernels, as ``predzoo.training.trainer.train`` runs (about 5 % faster
+    than the default kernels on this batch: the serial ``index_put`` backward beats the atomic one).
+    """
+    from predzoo.seeding import deterministic_kernels
+
+    with deterministic_kernels(device):
+        return _measure(
+            batch, samples=samples, stage=stage, rounds=rounds, warmup=warmup, device=device, seed=seed
+        )
+
+
+def _measure(
+    batch: Any, *, samples: int, stage: str, rounds: int, warmup: int, device: str, seed: int
+) -> dict[str, float]:
     from predzoo.registry import build_predictor
 
     dev = torch.device(device)
