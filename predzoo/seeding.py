@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import functools
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from typing import ParamSpec, TypeVar
 
 import numpy as np
 import torch
+
+P = ParamSpec("P")
+R = TypeVar("R")
 
 #: the "epoch" evaluation draws use, distinct from every training epoch
 EVAL_EPOCH = 1 << 30
@@ -43,3 +48,14 @@ def deterministic_kernels(device: str | torch.device = "cpu") -> Iterator[None]:
         yield
     finally:
         torch.use_deterministic_algorithms(before[0], warn_only=before[1])
+
+
+def on_deterministic_kernels(fn: Callable[P, R]) -> Callable[P, R]:
+    """Run ``fn`` inside :func:`deterministic_kernels` for its ``device`` keyword (default CPU)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: P.args, **kwargs: P.kwargs) -> R:
+        with deterministic_kernels(kwargs.get("device", "cpu")):  # type: ignore[arg-type]
+            return fn(*args, **kwargs)
+
+    return wrapper

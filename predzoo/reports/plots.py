@@ -274,6 +274,20 @@ def plot_sample(
     return path
 
 
+def _save_panels(
+    fig: Figure, axes: np.ndarray, used: int, path: str | Path, title: str | None, fontsize: float
+) -> Path:
+    """Hide the panels past the first ``used``, title the figure, write it as a PNG at ``path``."""
+    for ax in list(axes.flat)[used:]:
+        ax.set_visible(False)
+    if title:
+        fig.suptitle(title, fontsize=fontsize)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, format="png")
+    return path
+
+
 @_default_style
 def plot_metrics_bars(
     results: Results,
@@ -316,14 +330,7 @@ def plot_metrics_bars(
         ax.set_xticks(x, models, rotation=35, ha="right", fontsize=7)
         ax.tick_params(axis="y", labelsize=7)
         ax.grid(True, axis="y", lw=0.3, alpha=0.5)
-    for ax in list(axes.flat)[len(columns) :]:
-        ax.set_visible(False)
-    if title:
-        fig.suptitle(title, fontsize=10)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, format="png")
-    return path
+    return _save_panels(fig, axes, len(columns), path, title, fontsize=10)
 
 
 @_default_style
@@ -368,14 +375,7 @@ def plot_differences(
         ax.set_yticks(y, rows, fontsize=7)
         ax.tick_params(axis="x", labelsize=7)
         ax.grid(True, axis="x", lw=0.3, alpha=0.5)
-    for ax in list(axes.flat)[len(columns) :]:
-        ax.set_visible(False)
-    if title:
-        fig.suptitle(title, fontsize=9)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, format="png")
-    return path
+    return _save_panels(fig, axes, len(columns), path, title, fontsize=9)
 
 
 #: validation metrics drawn beside the losses on a learning-curve figure, when logged.
@@ -415,10 +415,5 @@ def plot_learning_curves(history: Sequence[Mapping[str, float]], path: str | Pat
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.tick_params(labelsize=7)
         ax.grid(True, lw=0.3, alpha=0.5)
-    for ax in list(axes.flat)[len(panels) :]:
-        ax.set_visible(False)
-    fig.suptitle(title or "learning curves (dashed: pre-training → fine-tuning)", fontsize=10)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, format="png")
-    return path
+    title = title or "learning curves (dashed: pre-training → fine-tuning)"
+    return _save_panels(fig, axes, len(panels), path, title, fontsize=10)

@@ -32,7 +32,7 @@ from predzoo.data.dataset import CacheDataset, make_loader
 from predzoo.errors import PredzooError
 from predzoo.model.predictor import Predictor
 from predzoo.reports.plots import plot_learning_curves
-from predzoo.seeding import deterministic_kernels, step_generator
+from predzoo.seeding import on_deterministic_kernels, step_generator
 from predzoo.training.config import RunConfig
 from predzoo.training.tensorboard import open_event_log
 
@@ -89,26 +89,8 @@ def validate(
     return evaluate_loader(model, loader, seed=seed, device=device)
 
 
+@on_deterministic_kernels
 def train(
-    run: RunConfig,
-    train_cache: str | Path,
-    val_cache: str | Path,
-    out_dir: str | Path,
-    *,
-    resume: bool = False,
-    device: str | torch.device = "cpu",
-    on_event: Callable[[Event], None] | None = None,
-) -> TrainResult:
-    """Train ``run`` on ``train_cache``, validate on ``val_cache`` each epoch, write under ``out_dir``.
-
-    On the CPU with torch's deterministic kernels (:func:`~predzoo.seeding.deterministic_kernels`), so a
-    run gives the same bits alone or beside other jobs; see :func:`_train` for what is written.
-    """
-    with deterministic_kernels(device):
-        return _train(run, train_cache, val_cache, out_dir, resume=resume, device=device, on_event=on_event)
-
-
-def _train(
     run: RunConfig,
     train_cache: str | Path,
     val_cache: str | Path,
@@ -122,8 +104,11 @@ def _train(
 
     ``out_dir`` receives ``last.pt`` (every epoch), ``best.pt`` (lowest validation minADE_10),
     ``log.jsonl``, ``curves.png`` (losses and validation metrics per epoch), ``run.json``, and
-    ``tensorboard/`` event files when the ``tensorboard`` package is installed. With ``resume`` a matching ``last.pt`` is continued; without it an
-    existing ``last.pt`` is an error, so finished work is never overwritten by accident.
+    ``tensorboard/`` event files when the ``tensorboard`` package is installed. With ``resume`` a
+    matching ``last.pt`` is continued; without it an existing ``last.pt`` is an error, so finished work is
+    never overwritten by accident. On the CPU it runs under torch's deterministic kernels
+    (:func:`~predzoo.seeding.on_deterministic_kernels`), so a run gives the same bits alone or beside
+    other jobs.
     """
     t0 = time.perf_counter()
     emit = on_event or (lambda event: None)
