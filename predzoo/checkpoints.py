@@ -16,6 +16,7 @@ from typing import Any
 import torch
 
 from predzoo.errors import PredzooError
+from predzoo.model.decoding import SamplingConfig
 from predzoo.model.predictor import Predictor
 from predzoo.registry import build_predictor, get_decoder_cls, load_presets
 from predzoo.training.config import RunConfig
@@ -54,7 +55,7 @@ def load_checkpoint(path: str | Path, run: RunConfig | None = None) -> dict[str,
 
 #: the decoders' default output length (6 s at 2 Hz); a run stores ``future_steps`` only when it differs,
 #: so nuScenes runs and their checkpoints keep the run config they had.
-DEFAULT_FUTURE_STEPS = 12
+DEFAULT_FUTURE_STEPS = SamplingConfig.future_steps
 
 
 def with_cache_horizon(run: RunConfig, cache_future_steps: int) -> RunConfig:

@@ -80,7 +80,7 @@ def parameter_counts(registry: str | None = None) -> dict[str, dict[str, int | s
     return counts
 
 
-def sample_counts(registry: str | None = None) -> dict[str, dict[str, int]]:
+def preset_sample_counts(registry: str | None = None) -> dict[str, dict[str, int]]:
     """``{decoder preset: {"train": S, "eval": S}}`` for the presets whose decoder samples."""
     from predzoo.registry import get_decoder_cls, load_presets
 
@@ -102,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"{dist}=={version}")
         return 0
     params = parameter_counts(args.registry) if args.params else None
-    samples = sample_counts(args.registry) if args.params else None
+    samples = preset_sample_counts(args.registry) if args.params else None
     if args.json:
         extra = {"parameters": params, "samples": samples} if params else {}
         print(json.dumps({"components": rows, **extra}, indent=2))
