@@ -52,15 +52,25 @@ class DataSource:
 
 
 def sumo_town(
-    preset: str = "quick", seed: int = 0, progress: Callable[[str, float], None] | None = None
+    preset: str = "quick",
+    seed: int = 0,
+    progress: Callable[[str, float], None] | None = None,
+    dataset: str = NUSCENES,
 ) -> DataSource:
-    """The SUMO-town dataroot of ``preset`` (simulated on first use, then reused)."""
-    from predzoo.data.sumo_town import synthesize
+    """The SUMO-town dataroot of ``preset`` in ``dataset``'s format (simulated on first use, then reused):
+    nuScenes' by default, or a dataset plugin's writer (``av2``)."""
+    if dataset == NUSCENES:
+        from predzoo.data.sumo_town import synthesize
 
-    root = synthesize(
-        data_home() / f"sumo-town-{preset}-seed{seed}", preset=preset, seed=seed, progress=progress
-    )
-    return DataSource(Path(root), SUMO_VERSION)
+        root = synthesize(
+            data_home() / f"sumo-town-{preset}-seed{seed}", preset=preset, seed=seed, progress=progress
+        )
+        return DataSource(Path(root), SUMO_VERSION)
+    from predzoo.registry import get_dataset_cls
+
+    out = data_home() / f"sumo-town-{preset}-seed{seed}-{dataset}"
+    root = get_dataset_cls(dataset).synthesize_sumo_town(out, preset, seed, progress)
+    return DataSource(Path(root), SUMO_VERSION, dataset=dataset)
 
 
 def cache_dir(source: DataSource, split: str, config: SceneConfig) -> Path:

@@ -18,6 +18,7 @@ from rich.progress import (
 from rich.table import Table
 
 from predzoo.config import SceneConfig
+from predzoo.errors import PredzooError
 
 console = Console()
 
@@ -47,8 +48,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     fix.add_argument("--out", required=True, type=Path)
     fix.set_defaults(func=run_fixture)
 
-    synth = dsub.add_parser("synth", help="simulate the SUMO-town default dataset (nuScenes format)")
+    synth = dsub.add_parser("synth", help="simulate the SUMO-town default dataset (nuScenes or AV2 format)")
     synth.add_argument("--out", required=True, type=Path)
+    synth.add_argument(
+        "--format", default="nuscenes", help="nuscenes (default) or a dataset plugin that writes it: av2"
+    )
     synth.add_argument("--preset", default="quick", help="quick (first run, CI) or full")
     synth.add_argument("--seed", type=int, default=0)
     synth.set_defaults(func=run_synth)
@@ -144,10 +148,22 @@ def run_fixture(args: argparse.Namespace) -> int:
 
 
 def run_synth(args: argparse.Namespace) -> int:
-    from predzoo.data.sumo_town import synthesize
+    from predzoo.commands.checks import check_dataset
+    from predzoo.data.sumo_town import check_preset, synthesize
 
+    check_dataset(args.format)
+    try:
+        check_preset(args.preset)
+    except ValueError as exc:
+        raise PredzooError(str(exc)) from None
     with progress_bar() as bar:
         task = bar.add_task(f"SUMO-town {args.preset}", total=100)
-        root = synthesize(args.out, preset=args.preset, seed=args.seed, progress=synth_progress(bar, task))
-    console.print(f"SUMO-town dataroot: {root}")
+        report = synth_progress(bar, task)
+        if args.format == "nuscenes":
+            root = synthesize(args.out, preset=args.preset, seed=args.seed, progress=report)
+        else:
+            from predzoo.registry import get_dataset_cls
+
+            root = get_dataset_cls(args.format).synthesize_sumo_town(args.out, args.preset, args.seed, report)
+    console.print(f"SUMO-town dataroot ({args.format} format): {root}")
     return 0

@@ -62,7 +62,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     run = sub.add_parser("run", help="train and evaluate one combination end to end (SUMO-town by default)")
     _common(run)
     run.add_argument(
-        "--dataroot", type=Path, default=None, help="the dataset's dataroot (default: SUMO-town)"
+        "--dataroot",
+        type=Path,
+        default=None,
+        help="the dataset's dataroot (default: SUMO-town, written in --dataset's format)",
     )
     run.add_argument(
         "--dataset",
@@ -195,10 +198,6 @@ def run_command(args: argparse.Namespace) -> int:
 
     check_training_args(args)
     check_model(args.encoder, args.decoder)
-    if args.dataroot is None and args.dataset != "nuscenes":
-        raise PredzooError(
-            f"--dataset {args.dataset} needs --dataroot (SUMO-town is written in nuScenes format)"
-        )
     if args.dataroot is not None and not args.dataroot.is_dir():
         what = "is not a folder" if args.dataroot.exists() else "does not exist"
         raise PredzooError(f"--dataroot {args.dataroot} {what}")
@@ -207,7 +206,7 @@ def run_command(args: argparse.Namespace) -> int:
     with progress_bar() as bar:
         if args.dataroot is None:
             task = bar.add_task("SUMO-town", total=100)
-            source = pipeline.sumo_town(args.preset, 0, progress=synth_progress(bar, task))
+            source = pipeline.sumo_town(args.preset, 0, synth_progress(bar, task), dataset=args.dataset)
         else:
             names = args.splits.split(",")
             if len(names) != 3:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -46,6 +46,17 @@ class DatasetAdapter(Configurable):
     def recognizes(cls, dataroot: str | Path) -> bool:
         """Whether ``dataroot`` looks like this adapter's format (cheap: a few ``stat`` calls)."""
         return False
+
+    @classmethod
+    def synthesize_sumo_town(
+        cls, out: str | Path, preset: str, seed: int, progress: Callable[[str, float], None] | None = None
+    ) -> Path:
+        """Write SUMO-town ``preset`` in this dataset's format at ``out`` (or reuse it): what
+        ``predzoo data synth --format NAME`` and ``predzoo run --dataset NAME`` with no dataroot call.
+        A dataset without a writer says so in one line."""
+        from predzoo.errors import PredzooError
+
+        raise PredzooError(f"dataset {cls.name!r} cannot write SUMO-town; pass --dataroot")
 
     def split_tokens(self, split: str) -> list[str]:
         """The targets of ``split`` in a stable order; an unknown or empty split raises ``DatarootError``."""

@@ -29,6 +29,7 @@ What AV2 has and nuScenes has not, and back:
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
@@ -155,6 +156,15 @@ class AV2Adapter(DatasetAdapter):
         return SceneConfig(past_seconds=4.9, future_seconds=6.0, frequency_hz=10.0, traversal_densify=2)
 
     @classmethod
+    def synthesize_sumo_town(
+        cls, out: str | Path, preset: str, seed: int, progress: Callable[[str, float], None] | None = None
+    ) -> Path:
+        """SUMO-town as AV2 scenarios and maps (:mod:`predzoo_plugins.datasets.av2.sumo_town`)."""
+        from predzoo_plugins.datasets.av2.sumo_town import synthesize_av2
+
+        return synthesize_av2(out, preset, seed, progress)
+
+    @classmethod
     def recognizes(cls, dataroot: str | Path) -> bool:
         root = Path(dataroot)
         return any(next(root.glob(f"{f}/*/scenario_*.parquet"), None) for f in ("train", "val", "test"))
@@ -163,7 +173,7 @@ class AV2Adapter(DatasetAdapter):
         """Off-road and lane metrics against each scenario's own map (drivable areas, lanes)."""
         from predzoo_plugins.datasets.av2.evaluation import AV2EvalMaps
 
-        return AV2EvalMaps(self.dataroot, self.scene, sorted(set(SPLIT_FOLDERS.values())))
+        return AV2EvalMaps(self.dataroot, self.scene, ("train", "train_val", "val"))
 
     def benchmark_metrics(self) -> Any:
         """minADE/minFDE/MissRate_2/brier-minFDE at K = 1 and 6, by ``av2``'s own functions."""
@@ -173,13 +183,20 @@ class AV2Adapter(DatasetAdapter):
 
     # -- splits ----------------------------------------------------------------------------------------
     def split_tokens(self, split: str) -> list[str]:
-        """``folder/scenario_id`` of every scenario of ``split``, sorted; an empty split is an error."""
+        """``folder/scenario_id`` of every scenario of ``split``, sorted; an empty split is an error.
+
+        A dataroot with a ``train_val`` folder (SUMO-town as AV2) holds its model-selection split there;
+        otherwise ``train_val`` is every ``holdout_every``-th ``train`` scenario and ``train`` the rest.
+        """
         if split not in SPLIT_FOLDERS:
             raise DatarootError(f"unknown AV2 split {split!r}; choose one of {', '.join(SPLIT_FOLDERS)}")
         folder = SPLIT_FOLDERS[split]
+        own_holdout = (self.dataroot / "train_val").is_dir()  # SUMO-town as AV2 writes its own
+        if own_holdout and split == "train_val":
+            folder = "train_val"
         root = self.dataroot / folder
         ids = sorted(d.name for d in root.iterdir() if d.is_dir()) if root.is_dir() else []
-        if split != "val":
+        if split != "val" and not own_holdout:
             every = self.config.holdout_every
             ids = [s for k, s in enumerate(ids) if (k % every == 0) == (split == "train_val")]
         if not ids:

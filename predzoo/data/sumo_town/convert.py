@@ -62,13 +62,14 @@ def to_poses(fcd: Fcd, offset: np.ndarray) -> Poses:
     )
 
 
-def _window(p: Poses, k0: int, frames: int) -> slice:
+def window_rows(p: Poses, k0: int, frames: int) -> slice:
+    """The rows of frames ``k0 … k0 + frames - 1`` (rows are sorted by frame)."""
     a = min(max(k0 - p.k_min, 0), len(p.frame_start) - 1)
     b = min(max(k0 + frames - p.k_min, 0), len(p.frame_start) - 1)
     return slice(int(p.frame_start[a]), int(p.frame_start[b]))
 
 
-def _agent_paths(p: Poses, rows: slice, k0: int, frames: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def agent_paths(p: Poses, rows: slice, k0: int, frames: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Agents present at every frame of the window: (agents, positions (A, frames, 2), yaw (A, frames))."""
     ag = p.agent[rows]
     fr = p.frame[rows] - k0
@@ -91,8 +92,8 @@ def pick_egos(
 ) -> list[tuple[int, np.ndarray, np.ndarray]]:
     """Cars present for the whole scene that drive at least ``min_travel`` m, kept ``separation`` m apart
     at every frame so that scenes of one time slot do not show the same traffic."""
-    rows = _window(p, k0, SCENE_FRAMES)
-    agents, pos, yaw = _agent_paths(p, rows, k0, SCENE_FRAMES)
+    rows = window_rows(p, k0, SCENE_FRAMES)
+    agents, pos, yaw = agent_paths(p, rows, k0, SCENE_FRAMES)
     if len(agents) == 0:
         return []
     is_car = np.array([p.vtypes[a].category == "vehicle.car" for a in agents], dtype=bool)
@@ -122,7 +123,7 @@ def build_scene(
 ) -> SceneRecord:
     """One scene: every agent within ``radius`` of the ego, one track per run of consecutive frames."""
     _, ego_pos, ego_yaw = ego
-    rows = _window(p, k0, SCENE_FRAMES)
+    rows = window_rows(p, k0, SCENE_FRAMES)
     fr = p.frame[rows] - k0
     xy = p.xy[rows]
     keep = np.linalg.norm(xy - ego_pos[fr], axis=1) <= radius

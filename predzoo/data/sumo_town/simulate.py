@@ -16,7 +16,7 @@ STEP_S = 0.5  # SUMO step = the 2 Hz of nuScenes samples, so every step is a sam
 class Fcd:
     """Every pose of every agent, one row per (agent, step); SUMO coordinates, raw FCD values."""
 
-    frame: np.ndarray  # (R,) int64 step index (time / STEP_S)
+    frame: np.ndarray  # (R,) int64 step index (time / step)
     agent: np.ndarray  # (R,) int64 index into ``ids``
     x: np.ndarray  # (R,) float64 front-bumper centre (vehicles) or position (persons)
     y: np.ndarray
@@ -35,14 +35,18 @@ def run_sumo(
     seed: int,
     workdir: Path,
     stem: str,
+    step_s: float = STEP_S,
 ) -> Path:
-    """Simulate ``[0, end_s]`` and write FCD (CSV) from ``record_from_s`` on; returns the FCD path."""
+    """Simulate ``[0, end_s]`` and write FCD (CSV) from ``record_from_s`` on; returns the FCD path.
+
+    ``step_s`` is SUMO's step and the FCD period: 0.5 s gives nuScenes' 2 Hz samples, 0.1 s AV2's 10 Hz.
+    """
     fcd = workdir / f"{stem}.fcd.csv"
     tools.run(
         "sumo",
         [
             "-n", net.name, "-r", ",".join(r.name for r in routes),
-            "--begin", "0", "--end", f"{end_s:g}", "--step-length", f"{STEP_S:g}",
+            "--begin", "0", "--end", f"{end_s:g}", "--step-length", f"{step_s:g}",
             "--seed", str(seed),
             # lane changes take time: the vehicle drifts across instead of jumping 3.2 m in one step
             "--lanechange.duration", "3",
@@ -59,8 +63,9 @@ def run_sumo(
     return fcd
 
 
-def read_fcd(path: Path) -> Fcd:
-    """Parse sumo's CSV FCD with numpy's C reader (a few hundred ms per million rows)."""
+def read_fcd(path: Path, step_s: float = STEP_S) -> Fcd:
+    """Parse sumo's CSV FCD with numpy's C reader (a few hundred ms per million rows); frames count steps
+    of ``step_s`` seconds."""
     with open(path) as f:
         header = f.readline().strip().split(";")
     need = ("time", "id", "x", "y", "angle", "type", "speed")
@@ -86,7 +91,7 @@ def read_fcd(path: Path) -> Fcd:
     types = np.empty(len(ids), dtype=txt.dtype)
     types[agent] = txt[:, 1]
     return Fcd(
-        frame=np.rint(num[:, 0] / STEP_S).astype(np.int64),
+        frame=np.rint(num[:, 0] / step_s).astype(np.int64),
         agent=agent.astype(np.int64),
         x=num[:, 1],
         y=num[:, 2],

@@ -20,13 +20,14 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 
 from predzoo.data import nuscenes_writer as writer
 from predzoo.data.nuscenes_writer import MapLayers, SceneRecord
 
-from .convert import build_scene, pick_egos, time_base_us, to_poses
+from .convert import Poses, build_scene, pick_egos, time_base_us, to_poses
 from .demand import build_demand
 from .network import NetSpec, build_network, read_network
 from .presets import PRESETS, SPLIT_CAPACITY, SPLITS, Preset
@@ -42,6 +43,19 @@ Progress = Callable[[str, float], None]
 
 
 @dataclass
+class TownMap:
+    """One simulated map: its layers, every pose of every agent, and the tools' wall times."""
+
+    index: int
+    spec: NetSpec
+    layers: MapLayers
+    poses: Poses
+    step_s: float
+    seconds: dict[str, float] = field(default_factory=dict)
+    fcd_rows: int = 0
+
+
+@dataclass
 class MapResult:
     layers: MapLayers
     scenes: dict[str, list[SceneRecord]]
@@ -49,17 +63,19 @@ class MapResult:
     fcd_rows: int = 0
 
 
-def _stamp_matches(out: Path, preset: str, seed: int) -> bool:
-    try:
-        stamp = json.loads((out / STAMP).read_text())
-    except (OSError, ValueError):
+T = TypeVar("T")
+
+
+def stamp_matches(out: Path, expected: dict) -> bool:
+    """Whether ``out`` holds a completed dataroot whose stamp has every item of ``expected``.
+
+    Stamps written before the ``format`` key existed are nuScenes-format ones.
+    """
+    stamp = read_stamp(out)
+    if stamp is None:
         return False
-    return (
-        stamp.get("preset") == preset
-        and stamp.get("seed") == seed
-        and stamp.get("generator_version") == GENERATOR_VERSION
-        and (out / VERSION).is_dir()
-    )
+    stamp.setdefault("format", "nuscenes")
+    return all(stamp.get(k) == v for k, v in expected.items())
 
 
 def read_stamp(dataroot: str | Path) -> dict | None:
@@ -70,13 +86,18 @@ def read_stamp(dataroot: str | Path) -> dict | None:
         return None
 
 
-def _simulate_map(
-    tools: SumoTools, preset: Preset, spec: NetSpec, map_index: int, seed: int, workdir: Path
-) -> MapResult:
-    """One map from network to scene records, in SUMO's files under ``workdir``."""
+def simulate_map(
+    tools: SumoTools, preset: Preset, spec: NetSpec, map_index: int, seed: int, workdir: Path, step_s: float
+) -> TownMap:
+    """One map from network to poses, in SUMO's files under ``workdir``.
+
+    Every tool gets its own seed from ``seed`` and the map's index, so a map's traffic does not depend on
+    the schedule, and the nuScenes and AV2 formats share networks, demand and split windows (the AV2
+    format simulates at its 10 Hz step, so its traffic is its own draw of the same demand).
+    """
     seconds: dict[str, float] = {}
     t = time.perf_counter()
-    base = seed * 1000 + map_index * 100  # every tool and map its own seed, all from the one seed
+    base = seed * 1000 + map_index * 100
     net = build_network(tools, spec, base + 1, workdir)
     sumo_net = read_network(net, spec.map_name, spec.margin)
     seconds["network"] = time.perf_counter() - t
@@ -87,15 +108,109 @@ def _simulate_map(
     seconds["demand"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    fcd_path = run_sumo(tools, net, routes, end_s, preset.warmup_s, base + 20, workdir, spec.map_name)
+    fcd_path = run_sumo(
+        tools, net, routes, end_s, preset.warmup_s, base + 20, workdir, spec.map_name, step_s=step_s
+    )
     seconds["simulate"] = time.perf_counter() - t
-
-    t = time.perf_counter()
-    fcd = read_fcd(fcd_path)
+    fcd = read_fcd(fcd_path, step_s)
     if len(fcd.frame) == 0:
         raise SumoError(f"sumo recorded no traffic on {spec.map_name} (FCD {fcd_path} is empty)")
     poses = to_poses(fcd, sumo_net.offset)
-    rng = np.random.default_rng([seed, map_index])
+    return TownMap(map_index, spec, sumo_net.layers, poses, step_s, seconds, len(fcd.frame))
+
+
+def simulate_town(
+    preset: str,
+    seed: int,
+    per_map: Callable[[TownMap], T],
+    report: Progress,
+    *,
+    step_s: float = STEP_S,
+    sumo_home: str | Path | None = None,
+    workers: int | None = None,
+) -> list[T]:
+    """Simulate every map of ``preset`` and return ``per_map`` of each, in the preset's map order.
+
+    Maps run ``workers`` at a time (default: 2, or 1 on a single core); ``per_map`` runs in the map's
+    worker, so turning poses into scenes overlaps the next map's simulation. Progress goes 0 → 0.7.
+    """
+    spec = PRESETS[preset]
+    tools = SumoTools(sumo_home)
+    tools.check()
+
+    def one(i: int, net_spec: NetSpec, sumo_dir: Path) -> T:
+        wd = sumo_dir / net_spec.map_name
+        wd.mkdir()
+        return per_map(simulate_map(tools, spec, net_spec, i, seed, wd, step_s))
+
+    with tempfile.TemporaryDirectory(prefix="predzoo-sumo-") as sumo_dir:
+        report("simulate", 0.0)
+        results: list[T] = []
+        with ThreadPoolExecutor(max_workers=workers or min(2, os.cpu_count() or 1)) as pool:
+            futures = [pool.submit(one, i, m, Path(sumo_dir)) for i, m in enumerate(spec.maps)]
+            try:
+                for fut in futures:
+                    results.append(fut.result())
+                    report("simulate", 0.7 * len(results) / len(spec.maps))
+            except BaseException:
+                for fut in futures:  # maps not started yet are dropped; a running one finishes
+                    fut.cancel()
+                raise
+    return results
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    elif path.exists() or path.is_symlink():
+        path.unlink()
+
+
+def build_dataroot(out: str | Path, stamp: dict, fill: Callable[[Path], dict]) -> Path:
+    """Build a dataroot at ``out`` atomically: reuse it if its stamp has every item of ``stamp``.
+
+    ``fill(partial)`` writes everything into a hidden sibling folder and returns extra stamp items; the
+    stamp is written last and the folder renamed into place, so a folder without a stamp was never
+    completed, and an older dataroot (another preset or seed) is replaced only once the new one is whole.
+    A non-empty folder without a stamp is never overwritten.
+    """
+    out = Path(out)
+    if stamp_matches(out, stamp):
+        return out
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"{out} exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and read_stamp(out) is None:
+        raise FileExistsError(
+            f"{out} is not empty and is not a SUMO-town dataroot (no {STAMP}); refusing to overwrite it"
+        )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    partial = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    try:
+        full = {**stamp, **fill(partial)}
+        (partial / STAMP).write_text(json.dumps(full, indent=2, sort_keys=True) + "\n")
+        if out.exists():
+            trash = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+            os.replace(out, trash / "old")
+            os.replace(partial, out)
+            _remove(trash)
+        else:
+            os.replace(partial, out)
+    except BaseException:
+        _remove(partial)
+        raise
+    return out
+
+
+def check_preset(preset: str) -> None:
+    if preset not in PRESETS:
+        raise ValueError(f"unknown SUMO-town preset {preset!r} (known: {', '.join(sorted(PRESETS))})")
+
+
+def _nuscenes_scenes(town: TownMap, preset: Preset, seed: int) -> MapResult:
+    """The 20 s scenes of one map: per split time slot, up to ``egos_per_slot`` egos far apart."""
+    t = time.perf_counter()
+    poses, spec = town.poses, town.spec
+    rng = np.random.default_rng([seed, town.index])
     scenes: dict[str, list[SceneRecord]] = {s: [] for s in SPLITS}
     for split, starts in preset.slot_starts().items():
         for t0 in starts:
@@ -108,18 +223,11 @@ def _simulate_map(
                 )
                 scenes[split].append(
                     build_scene(
-                        poses, k0, ego, preset.agent_radius_m, spec.map_name, time_base_us(map_index), desc
+                        poses, k0, ego, preset.agent_radius_m, spec.map_name, time_base_us(town.index), desc
                     )
                 )
-    seconds["convert"] = time.perf_counter() - t
-    return MapResult(layers=sumo_net.layers, scenes=scenes, seconds=seconds, fcd_rows=len(fcd.frame))
-
-
-def _remove(path: Path) -> None:
-    if path.is_dir() and not path.is_symlink():
-        shutil.rmtree(path, ignore_errors=True)
-    elif path.exists() or path.is_symlink():
-        path.unlink()
+    seconds = {**town.seconds, "convert": time.perf_counter() - t}
+    return MapResult(layers=town.layers, scenes=scenes, seconds=seconds, fcd_rows=town.fcd_rows)
 
 
 def synthesize(
@@ -143,84 +251,47 @@ def synthesize(
     :raises ValueError: unknown preset.
     :raises SumoError: a SUMO tool is missing or failed (with its stderr).
     """
-    if preset not in PRESETS:
-        raise ValueError(f"unknown SUMO-town preset {preset!r} (known: {', '.join(sorted(PRESETS))})")
-    out = Path(out)
+    check_preset(preset)
     report = progress or (lambda stage, fraction: None)
-    if _stamp_matches(out, preset, seed):
+    stamp = {"preset": preset, "seed": seed, "generator_version": GENERATOR_VERSION, "format": "nuscenes"}
+    if stamp_matches(Path(out), stamp) and (Path(out) / VERSION).is_dir():
         report("cached", 1.0)
-        return out
-    if out.exists() and not out.is_dir():
-        raise FileExistsError(f"{out} exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and read_stamp(out) is None:
-        raise FileExistsError(
-            f"{out} is not empty and is not a SUMO-town dataroot (no {STAMP}); refusing to overwrite it"
-        )
-
+        return Path(out)
     spec = PRESETS[preset]
-    tools = SumoTools(sumo_home)
-    tools.check()
-    out.parent.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     _LAST_RUN.clear()
-    partial = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
-    try:
-        with tempfile.TemporaryDirectory(prefix="predzoo-sumo-") as sumo_dir:
-            n_workers = workers or min(2, os.cpu_count() or 1)
-            done = 0
-            report("simulate", 0.0)
-            results: list[MapResult] = []
-            with ThreadPoolExecutor(max_workers=n_workers) as pool:
-                futures = []
-                for i, net_spec in enumerate(spec.maps):
-                    wd = Path(sumo_dir) / net_spec.map_name
-                    wd.mkdir()
-                    futures.append(pool.submit(_simulate_map, tools, spec, net_spec, i, seed, wd))
-                try:
-                    for fut in futures:
-                        results.append(fut.result())
-                        done += 1
-                        report("simulate", 0.7 * done / len(spec.maps))
-                except BaseException:
-                    for fut in futures:  # maps not started yet are dropped; a running one finishes
-                        fut.cancel()
-                    raise
+    results: list[MapResult] = []
 
+    def fill(partial: Path) -> dict:
+        results.extend(
+            simulate_town(
+                preset,
+                seed,
+                lambda town: _nuscenes_scenes(town, spec, seed),
+                report,
+                sumo_home=sumo_home,
+                workers=workers,
+            )
+        )
         scenes = _name_scenes(results)
         report("write", 0.75)
         targets = {s.name: writer.default_prediction_targets(s) for s in scenes}
         writer.write_dataroot(partial, VERSION, [r.layers for r in results], scenes, targets)
-        counts = _counts(scenes, targets)
-        stamp = {
+        return {
             "generator": "predzoo SUMO-town",
-            "generator_version": GENERATOR_VERSION,
-            "preset": preset,
-            "seed": seed,
             "version": VERSION,
             "maps": [m.map_name for m in spec.maps],
-            "counts": counts,
+            "counts": _counts(scenes, targets),
         }
-        (partial / STAMP).write_text(json.dumps(stamp, indent=2, sort_keys=True) + "\n")
-        # swap into place: an old dataroot (another preset or seed) goes only once the new one is complete
-        if out.exists():
-            trash = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
-            os.replace(out, trash / "old")
-            os.replace(partial, out)
-            _remove(trash)
-        else:
-            os.replace(partial, out)
-    except BaseException:
-        _remove(partial)
-        raise
-    elapsed = time.perf_counter() - started
+
+    build_dataroot(out, stamp, fill)
     report("done", 1.0)
-    _LAST_RUN.clear()
     _LAST_RUN.update(
-        seconds=elapsed,
+        seconds=time.perf_counter() - started,
         per_map={r.layers.name: r.seconds for r in results},
         fcd_rows={r.layers.name: r.fcd_rows for r in results},
     )
-    return out
+    return Path(out)
 
 
 #: timings of the last synthesize() call in this process (kept out of the dataroot: not deterministic)
