@@ -120,3 +120,40 @@ def test_two_process_training_writes_a_loadable_rank0_checkpoint(caches, tmp_pat
 def test_run_reports_a_bad_dataroot_in_one_line(tmp_path, capsys):
     assert main(["run", "--dataroot", str(tmp_path / "nowhere"), "--out", str(tmp_path / "runs")]) == 1
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_patience_is_counted_in_fine_tuning_epochs_since_the_best():
+    run = RunConfig(pretrain_epochs=2, finetune_epochs=10, patience=3)
+    assert not run.patience_exhausted(1, 0)  # still pre-training
+    assert not run.patience_exhausted(3, 1)  # two fine-tuning epochs without a better one
+    assert run.patience_exhausted(4, 1)  # three: epochs 2, 3, 4 (best before fine-tuning began)
+    assert not run.patience_exhausted(6, 4) and run.patience_exhausted(7, 4)
+    assert not RunConfig(patience=0).patience_exhausted(100, 0)
+    # runs without early stopping keep the digests they had before the option existed
+    import hashlib
+    import json
+
+    before = {k: v for k, v in RunConfig().to_dict().items() if k not in ("num_workers", "patience")}
+    old = hashlib.sha256(json.dumps(before, sort_keys=True).encode()).hexdigest()[:16]
+    assert RunConfig().digest() == old != RunConfig(patience=2).digest()
+
+
+def test_early_stopping_ends_the_run_and_a_resume_stays_stopped(caches, tmp_path, monkeypatch):
+    import predzoo.training.trainer as trainer
+
+    scores = iter([5.0, 4.0, 4.5, 4.6, 3.0, 3.0, 3.0])  # best after epoch 1, then worse twice
+    real = trainer.validate
+
+    def fake_validate(*args, **kwargs):
+        metrics = real(*args, **kwargs)
+        return {**metrics, "minADE_10": next(scores)}
+
+    monkeypatch.setattr(trainer, "validate", fake_validate)
+    run = RunConfig(**{**TINY.to_dict(), "pretrain_epochs": 1, "finetune_epochs": 6, "patience": 2})
+    events = []
+    result = train(run, *caches, tmp_path / "run", on_event=events.append)
+    assert [r["epoch"] for r in result.history] == [0, 1, 2, 3]
+    assert result.best_epoch == 1
+    assert {"event": "stopped", "epoch": 3, "best_epoch": 1} in events
+    again = train(run, *caches, tmp_path / "run", resume=True)
+    assert len(again.history) == 4

@@ -100,7 +100,7 @@ def check_training_args(args: argparse.Namespace) -> None:
         check_sumo_preset(args.preset)
     for flag in ("seeds", "jobs", "batch_size", "num_samples", "train_samples", "eval_samples"):
         check_at_least(f"--{flag.replace('_', '-')}", getattr(args, flag, None))
-    for flag in ("pretrain_epochs", "finetune_epochs"):  # one stage may be skipped
+    for flag in ("pretrain_epochs", "finetune_epochs", "patience"):  # 0: a stage skipped, no early stop
         check_at_least(f"--{flag.replace('_', '-')}", getattr(args, flag, None), least=0)
     recipe = getattr(args, "recipe", None)
     if recipe is not None:

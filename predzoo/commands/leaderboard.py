@@ -38,7 +38,7 @@ from predzoo.errors import PredzooError
 console = Console()
 
 #: ``--flag`` → RunConfig field, set on top of the budget
-OVERRIDES = ("pretrain_epochs", "finetune_epochs", "batch_size", "train_limit", "val_limit")
+OVERRIDES = ("pretrain_epochs", "finetune_epochs", "patience", "batch_size", "train_limit", "val_limit")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

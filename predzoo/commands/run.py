@@ -45,6 +45,12 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--pretrain-epochs", type=int, default=None)
     p.add_argument("--finetune-epochs", type=int, default=None)
+    p.add_argument(
+        "--patience",
+        type=int,
+        default=None,
+        help="stop fine-tuning after N epochs without a better validation minADE_10 (0: off)",
+    )
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--lr", type=float, default=None)
     p.add_argument(
@@ -97,7 +103,7 @@ def run_config_from_args(args: argparse.Namespace, seed: int | None = None) -> R
     fields["seed"] = args.seed if seed is None else seed
     if args.recipe is not None:
         fields.update(RECIPES[args.recipe])
-    for name in ("pretrain_epochs", "finetune_epochs", "batch_size", "lr", "optimizer"):
+    for name in ("pretrain_epochs", "finetune_epochs", "patience", "batch_size", "lr", "optimizer"):
         value = getattr(args, name)
         if value is not None:
             fields[name] = value

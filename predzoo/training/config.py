@@ -59,6 +59,9 @@ class RunConfig:
     val_limit: int = 0
     #: DataLoader worker processes (does not change results).
     num_workers: int = 0
+    #: early stopping: end fine-tuning after this many fine-tuning epochs without a better validation
+    #: minADE_10 than the best so far (0: train every epoch). The epochs become an upper bound.
+    patience: int = 0
 
     @property
     def epochs(self) -> int:
@@ -66,6 +69,13 @@ class RunConfig:
 
     def stage_of(self, epoch: int) -> str:
         return "pretrain" if epoch < self.pretrain_epochs else "finetune"
+
+    def patience_exhausted(self, last_epoch: int, best_epoch: int) -> bool:
+        """Whether early stopping ends the run after ``last_epoch`` (0-based; −1 before any): ``patience``
+        fine-tuning epochs have passed since the best epoch (or since fine-tuning began, if later)."""
+        if self.patience <= 0 or last_epoch < self.pretrain_epochs:
+            return False
+        return last_epoch - max(best_epoch, self.pretrain_epochs - 1) >= self.patience
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -93,4 +103,6 @@ class RunConfig:
     def digest(self) -> str:
         """Everything that shapes the result (not the number of loader workers)."""
         payload = {k: v for k, v in self.to_dict().items() if k != "num_workers"}
+        if not self.patience:  # digests of runs without early stopping stay those of before it existed
+            payload.pop("patience")
         return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]

@@ -106,7 +106,9 @@ def train(
     ``log.jsonl``, ``curves.png`` (losses and validation metrics per epoch), ``run.json``, and
     ``tensorboard/`` event files when the ``tensorboard`` package is installed. With ``resume`` a
     matching ``last.pt`` is continued; without it an existing ``last.pt`` is an error, so finished work is
-    never overwritten by accident. On the CPU it runs under torch's deterministic kernels
+    never overwritten by accident. With ``run.patience`` > 0 fine-tuning ends early once that many
+    epochs pass without a better validation minADE_10 (a ``stopped`` event; a resumed run that had
+    stopped stays stopped). On the CPU it runs under torch's deterministic kernels
     (:func:`~predzoo.seeding.on_deterministic_kernels`), so a run gives the same bits alone or beside
     other jobs.
     """
@@ -162,6 +164,9 @@ def train(
     events = open_event_log(out, start_epoch) if rank == 0 else None
     emit({"event": "start", "epochs": run.epochs, "steps_per_epoch": len(loader), "start_epoch": start_epoch})
     for epoch in range(start_epoch, run.epochs):
+        if _stop_early(run, epoch - 1, best_epoch, world, device):
+            emit({"event": "stopped", "epoch": epoch - 1, "best_epoch": best_epoch})
+            break
         stage = run.stage_of(epoch)
         model.set_stage(stage)
         model.train()
@@ -236,6 +241,19 @@ def train(
     if events is not None:
         events.close()
     return TrainResult(out, best_epoch, best_metric, history, time.perf_counter() - t0)
+
+
+def _stop_early(run: RunConfig, last_epoch: int, best_epoch: int, world: int, device: torch.device) -> bool:
+    """Early stopping, decided on rank 0 (the only one that validates) and shared with the others.
+
+    Checked before each epoch, from the checkpoint's own counters, so a resumed run that had stopped
+    stays stopped."""
+    stop = run.patience_exhausted(last_epoch, best_epoch)
+    if world > 1:
+        flag = torch.tensor([float(stop)], device=device)
+        dist.broadcast(flag, src=0)
+        stop = bool(flag.item())
+    return stop
 
 
 def _optimizer(run: RunConfig, model: nn.Module) -> torch.optim.Optimizer:
