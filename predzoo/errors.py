@@ -22,6 +22,10 @@ class PluginError(PredzooError):
     """An unknown plugin name, a plugin that fails to import, or a broken preset."""
 
 
+class SubmissionError(PredzooError):
+    """A challenge submission that cannot be written: no format for the dataset, a file of another format."""
+
+
 def did_you_mean(name: str, known: Iterable[str]) -> str:
     """``"; did you mean 'x'?"`` when a known name is close to ``name``, else ``""``."""
     close = difflib.get_close_matches(name, list(known), n=1, cutoff=0.6)

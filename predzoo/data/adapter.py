@@ -3,13 +3,34 @@
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 from predzoo.config import SceneConfig
+from predzoo.errors import SubmissionError
 from predzoo.model.base import Configurable, NoConfig
 from predzoo.schema import SceneSample
+
+if TYPE_CHECKING:
+    from predzoo.data.batch import Batch
+    from predzoo.model.types import Prediction
+
+#: writes ``(batch, agent-frame prediction)`` pairs of a cache with this scene config to a file; the count
+SubmissionWriter = Callable[[Path, "Iterable[tuple[Batch, Prediction]]", SceneConfig], int]
+
+
+@dataclass(frozen=True)
+class SubmissionFormat:
+    """A benchmark's challenge submission file: ``predzoo submit`` checks ``--out`` against ``suffix``
+    before any prediction, then hands the predictions to ``write``."""
+
+    #: the file suffix, with its dot (``.parquet``)
+    suffix: str
+    #: what the file is, for messages (``the AV2 challenge parquet``)
+    description: str
+    write: SubmissionWriter
 
 
 class DatasetAdapter(Configurable):
@@ -19,7 +40,8 @@ class DatasetAdapter(Configurable):
     dataclass of its options) and ``splits``, and implements :meth:`split_tokens` and :meth:`build`, which
     ``predzoo data prepare`` calls (in forked workers, one token at a time). :meth:`default_scene` gives
     the dataset's own time base (frequency, history, horizon): the cache, the model's output length and
-    the metrics follow it. :meth:`recognizes` lets predzoo pick an adapter for a dataroot.
+    the metrics follow it. :meth:`recognizes` lets predzoo pick an adapter for a dataroot;
+    :meth:`submission_format` is the benchmark's challenge file, for ``predzoo submit``.
     """
 
     Config: ClassVar[type] = NoConfig
@@ -80,6 +102,15 @@ class DatasetAdapter(Configurable):
         """An accumulator (``update(prediction, batch)``, ``compute() -> dict``) of the dataset's own
         benchmark metrics, reported beside predzoo's; None when it has none."""
         return None
+
+    @classmethod
+    def submission_format(cls) -> SubmissionFormat:
+        """The dataset's challenge submission (``predzoo submit --dataset NAME``); by default it has none,
+        so ``submit`` stops with one line before it loads a model."""
+        raise SubmissionError(
+            f"dataset '{cls.name}' has no challenge submission format "
+            f"({cls.__name__} does not define submission_format())"
+        )
 
     def samples(self, split: str) -> Iterator[SceneSample]:
         """The usable samples of ``split``, in a stable order (skipped targets left out)."""

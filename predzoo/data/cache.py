@@ -87,6 +87,18 @@ def read_manifest(out: Path) -> dict | None:
         raise CacheError(f"{path} is corrupt ({exc}); delete {out} and prepare again") from exc
 
 
+def cache_dataset(out: str | Path) -> str:
+    """The dataset a cache was prepared from, so commands that read a cache need no ``--dataset``.
+
+    Its manifest key names it (``dataset``) for every dataset but nuScenes, whose caches predate the
+    field and keep their key; a key without it is therefore nuScenes.
+    """
+    manifest = read_manifest(Path(out))
+    if manifest is None:
+        raise CacheError(f"{out} holds no manifest: run `predzoo data prepare` first")
+    return str(manifest.get("key", {}).get("dataset", NUSCENES))
+
+
 def _write_manifest(out: Path, manifest: dict) -> None:
     tmp = out / f".{MANIFEST}.tmp"
     tmp.write_text(json.dumps(manifest, indent=1, sort_keys=True))
