@@ -4,22 +4,102 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 
 from predzoo.checkpoints import load_model
+from predzoo.config import SceneConfig
 from predzoo.data.dataset import CacheDataset, make_loader
 from predzoo.evaluation.baselines import constant_velocity
 from predzoo.evaluation.evaluate import predictions
 from predzoo.evaluation.maps import EvalMaps
 from predzoo.evaluation.metrics import MetricAccumulator, format_table
 from predzoo.evaluation.per_target import PER_TARGET, save_per_target
+from predzoo.model.predictor import Predictor
 from predzoo.pipeline import DataSource
 
 PLOTS = 4
 
-__all__ = ["evaluate_run", "format_table"]
+__all__ = ["Scores", "evaluate_run", "format_table", "score", "scoring"]
+
+
+@dataclass
+class Scores:
+    """What :func:`score` measured: the model's metrics, the baseline's (empty unless asked for), and the
+    model's accumulator (its per-target rows)."""
+
+    metrics: dict[str, float]
+    baseline: dict[str, float]
+    accumulator: MetricAccumulator
+
+
+def scoring(source: DataSource, config: SceneConfig) -> tuple[Any, EvalMaps]:
+    """The adapter (None for nuScenes) and the off-road/lane maps that score ``source``'s caches: a
+    dataset plugin's own maps, nuScenes' from the dataroot's map files."""
+    adapter = source.adapter(config)
+    return adapter, (adapter and adapter.eval_maps()) or EvalMaps(source.dataroot, config)
+
+
+def score(
+    model: Predictor,
+    dataset: CacheDataset,
+    seed: int,
+    *,
+    adapter: Any = None,
+    maps: EvalMaps | None = None,
+    baseline: bool = True,
+    device: str | torch.device = "cpu",
+    batch_size: int = 32,
+    progress: Callable[[int, int], None] | None = None,
+    plots: Path | None = None,
+) -> Scores:
+    """predzoo's metrics of ``model`` on ``dataset`` plus the adapter's benchmark metrics (AV2: minFDE_6,
+    brier-minFDE_6, …, computed by its package), and the same for the constant-velocity baseline.
+
+    The one scoring loop of ``run``, the leaderboard and ``evaluate``, so they agree on every number.
+    Without ``maps`` the map metrics (OffRoadRate, lanes_10) are left out; ``plots`` gets PNGs of the
+    first batch's samples.
+    """
+    from predzoo.reports.plots import plot_sample
+
+    loader = make_loader(dataset, batch_size)
+    hz = dataset.config.frequency_hz
+    acc = MetricAccumulator(maps=maps, frequency_hz=hz)
+    base = MetricAccumulator(maps=maps, frequency_hz=hz) if baseline else None
+    bench = adapter.benchmark_metrics() if adapter else None
+    bench_cv = adapter.benchmark_metrics() if adapter and baseline else None
+    if plots is not None:
+        plots.mkdir(exist_ok=True)
+    done = 0
+    for i, (batch, pred) in enumerate(predictions(model, loader, seed=seed, device=device)):
+        acc.update(pred, batch)
+        if bench is not None:
+            bench.update(pred, batch)
+        if base is not None:
+            cv = constant_velocity(batch, dt=1.0 / hz)
+            base.update(cv, batch)
+            if bench_cv is not None:
+                bench_cv.update(cv, batch)
+        if i == 0 and plots is not None:
+            for j in range(min(PLOTS, batch.size)):
+                plot_sample(
+                    (batch, j),
+                    pred,
+                    plots / f"sample-{j}.png",
+                    title=f"{batch.tokens[j][:8]}… {model.decoder.name}",
+                )
+        done += batch.size
+        if progress:
+            progress(done, len(dataset))
+    metrics = {**acc.compute(), **(bench.compute() if bench is not None else {})}
+    base_metrics = {
+        **(base.compute() if base is not None else {}),
+        **(bench_cv.compute() if bench_cv is not None else {}),
+    }
+    return Scores(metrics, base_metrics, acc)
 
 
 def evaluate_run(
@@ -35,45 +115,23 @@ def evaluate_run(
     Writes ``metrics.json`` (both, plus provenance), ``per_target.npz`` (:func:`~predzoo.evaluation.per_target.save_per_target`) and
     ``plots/*.png`` into ``run_dir``.
     """
-    from predzoo.reports.plots import plot_sample
-
     model, ckpt = load_model(run_dir)
     model.to(device)
     dataset = CacheDataset(test_cache)
-    loader = make_loader(dataset, batch_size)
-    adapter = source.adapter(dataset.config)
-    maps = (adapter and adapter.eval_maps()) or EvalMaps(source.dataroot, dataset.config)
-    hz = dataset.config.frequency_hz
-    acc, base = MetricAccumulator(maps=maps, frequency_hz=hz), MetricAccumulator(maps=maps, frequency_hz=hz)
-    # the dataset's own benchmark metrics (AV2: minFDE_6, brier-minFDE_6, …), computed by its package
-    bench = [adapter.benchmark_metrics(), adapter.benchmark_metrics()] if adapter else [None, None]
-    plots = run_dir / "plots"
-    plots.mkdir(exist_ok=True)
-    seed = ckpt["run"]["seed"]
-    done = 0
-    for i, (batch, pred) in enumerate(predictions(model, loader, seed=seed, device=device)):
-        cv = constant_velocity(batch, dt=1.0 / hz)
-        acc.update(pred, batch)
-        base.update(cv, batch)
-        for accumulator, p in zip(bench, (pred, cv), strict=True):
-            if accumulator is not None:
-                accumulator.update(p, batch)
-        if i == 0:
-            for j in range(min(PLOTS, batch.size)):
-                plot_sample(
-                    (batch, j),
-                    pred,
-                    plots / f"sample-{j}.png",
-                    title=f"{batch.tokens[j][:8]}… {model.decoder.name}",
-                )
-        done += batch.size
-        if progress:
-            progress(done, len(dataset))
-    metrics, baseline = acc.compute(), base.compute()
-    for accumulator, out in zip(bench, (metrics, baseline), strict=True):
-        if accumulator is not None:
-            out.update(accumulator.compute())
-    save_per_target(run_dir / PER_TARGET, acc.tokens, acc.per_sample())
+    adapter, maps = scoring(source, dataset.config)
+    scores = score(
+        model,
+        dataset,
+        ckpt["run"]["seed"],
+        adapter=adapter,
+        maps=maps,
+        device=device,
+        batch_size=batch_size,
+        progress=progress,
+        plots=run_dir / "plots",
+    )
+    metrics, baseline = scores.metrics, scores.baseline
+    save_per_target(run_dir / PER_TARGET, scores.accumulator.tokens, scores.accumulator.per_sample())
     (run_dir / "metrics.json").write_text(
         json.dumps(
             {
