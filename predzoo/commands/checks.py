@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Iterable
+from pathlib import Path
 
-from predzoo.errors import PredzooError, did_you_mean
+from predzoo.errors import CacheError, PredzooError, did_you_mean
 
 
 def check_choice(what: str, value: str, known: Iterable[str]) -> str:
@@ -40,6 +41,29 @@ def check_dataset(name: str) -> str:
     from predzoo.registry import list_datasets
 
     return check_choice("dataset", name, {"nuscenes", *list_datasets()})
+
+
+def check_dataroot_folder(dataroot: Path | None) -> None:
+    """``--dataroot``, when given, is a folder (without it, SUMO-town is simulated in the dataset's format)."""
+    if dataroot is not None and not dataroot.is_dir():
+        what = "is not a folder" if dataroot.exists() else "does not exist"
+        raise PredzooError(f"--dataroot {dataroot} {what}")
+
+
+def check_cache_dataset(flag: str | None, cache: Path) -> str:
+    """The dataset ``cache`` was prepared from (its manifest says); ``--dataset``, when given, only checks
+    it, so a nuScenes command never scores an AV2 cache by the nuScenes rules or the other way round."""
+    from predzoo.data.cache import cache_dataset
+
+    if flag is not None:
+        check_dataset(flag)
+    actual = cache_dataset(cache)
+    if flag is not None and flag != actual:
+        raise CacheError(
+            f"--dataset {flag}: cache {cache} was prepared from dataset '{actual}' "
+            f"(pass --dataset {actual}, or leave it out)"
+        )
+    return actual
 
 
 def check_split(dataset: str, split: str) -> str:

@@ -4,28 +4,50 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Iterable, Iterator
 from pathlib import Path
+from typing import Any
 
 from rich.console import Console
 
+from predzoo.commands.checks import check_cache_dataset, check_dataroot_folder
 from predzoo.commands.data import progress_bar
-from predzoo.errors import PredzooError
+from predzoo.errors import PredzooError, SubmissionError
 
 console = Console()
+err_console = Console(stderr=True)
+DATASET_HELP = (
+    "the cache's dataset, nuscenes or a dataset plugin (av2); read from the cache's manifest, so the flag "
+    "only checks it"
+)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     ev = sub.add_parser("evaluate", help="score a run's best checkpoint on a prepared cache")
     ev.add_argument("--run", type=Path, required=True, help="run folder (holds best.pt)")
     ev.add_argument("--cache", type=Path, required=True, help="prepared cache of the split to score")
-    ev.add_argument("--dataroot", type=Path, default=None, help="for OffRoadRate and lanes_10 (the maps)")
+    ev.add_argument(
+        "--dataroot",
+        type=Path,
+        default=None,
+        help="for OffRoadRate and lanes_10 (the maps) and a dataset plugin's benchmark metrics",
+    )
+    ev.add_argument("--dataset", default=None, help=DATASET_HELP)
     ev.add_argument("--json", action="store_true", help="print the metrics as JSON")
     ev.set_defaults(func=evaluate_command)
 
-    sm = sub.add_parser("submit", help="write the prediction challenge's submission JSON (global frame)")
+    sm = sub.add_parser(
+        "submit", help="write the challenge submission (global frame): nuScenes JSON, AV2 parquet"
+    )
     sm.add_argument("--run", type=Path, required=True)
     sm.add_argument("--cache", type=Path, required=True)
-    sm.add_argument("--out", type=Path, required=True, help="submission file to write")
+    sm.add_argument("--dataset", default=None, help=DATASET_HELP)
+    sm.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        help="submission file to write (.json for nuscenes, .parquet for av2)",
+    )
     sm.set_defaults(func=submit_command)
 
     sh = sub.add_parser("show", help="render samples of a cache (and a run's predictions) as PNGs")
@@ -36,7 +58,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     sh.set_defaults(func=show_command)
 
 
-def _scored(args: argparse.Namespace):
+def _scored(args: argparse.Namespace) -> tuple[Any, Iterator[Any]]:
     from predzoo.data.dataset import CacheDataset, make_loader
     from predzoo.evaluation.evaluate import predictions
     from predzoo.evaluation.report import load_model
@@ -47,36 +69,77 @@ def _scored(args: argparse.Namespace):
 
 
 def evaluate_command(args: argparse.Namespace) -> int:
-    from predzoo.evaluation.maps import EvalMaps
-    from predzoo.evaluation.metrics import MetricAccumulator, format_table
+    """Score the run on the cache by the code path of ``predzoo run`` (predzoo's metrics, and with
+    ``--dataroot`` the maps' and the dataset's own benchmark metrics); writes nothing into the run."""
+    from predzoo.checkpoints import load_model
+    from predzoo.data.cache import NUSCENES
+    from predzoo.data.dataset import CacheDataset
+    from predzoo.evaluation.metrics import format_table
+    from predzoo.evaluation.report import score, scoring
+    from predzoo.pipeline import DataSource
 
-    dataset, preds = _scored(args)
-    acc = MetricAccumulator(maps=EvalMaps(args.dataroot, dataset.config) if args.dataroot else None)
+    name = check_cache_dataset(args.dataset, args.cache)
+    check_dataroot_folder(args.dataroot)
+    model, ckpt = load_model(args.run)
+    dataset = CacheDataset(args.cache)
+    adapter, maps = None, None
+    if args.dataroot is not None:
+        adapter, maps = scoring(DataSource(args.dataroot, "", dataset=name), dataset.config)
+    elif name != NUSCENES:
+        err_console.print(
+            f"no --dataroot: predzoo's metrics only ({name}'s maps and benchmark metrics come from its dataroot)",
+            soft_wrap=True,
+            highlight=False,
+        )
     with progress_bar() as bar:
         task = bar.add_task("evaluate", total=len(dataset))
-        for batch, pred in preds:
-            acc.update(pred, batch)
-            bar.advance(task, batch.size)
-    metrics = acc.compute()
+        metrics = score(
+            model,
+            dataset,
+            ckpt["run"]["seed"],
+            adapter=adapter,
+            maps=maps,
+            baseline=False,
+            progress=lambda done, total: bar.update(task, completed=done),
+        ).metrics
     if args.json:
         print(json.dumps(metrics, indent=1))
     else:
-        console.print(format_table({str(args.run): metrics}))
+        columns = None
+        if name != NUSCENES:
+            from predzoo.registry import get_dataset_cls
+
+            columns = get_dataset_cls(name).table_metrics
+        console.print(format_table({str(args.run): metrics}, columns), soft_wrap=True, highlight=False)
     return 0
 
 
-def submit_command(args: argparse.Namespace) -> int:
-    from predzoo.evaluation.submission import submission_records, write_submission
+def _advancing(pairs: Iterable[Any], bar: Any, task: Any) -> Iterator[Any]:
+    """``pairs`` of (batch, prediction), advancing the progress bar as each batch is consumed."""
+    for batch, pred in pairs:
+        yield batch, pred
+        bar.advance(task, batch.size)
 
+
+def submit_command(args: argparse.Namespace) -> int:
+    """Write the cache's dataset's challenge submission; its format and ``--out``'s suffix are checked
+    before the model is loaded."""
+    from predzoo.evaluation.submission import submission_format
+
+    name = check_cache_dataset(args.dataset, args.cache)
+    fmt = submission_format(name)
+    if args.out.suffix.lower() != fmt.suffix:
+        got = f"'{args.out.suffix}'" if args.out.suffix else "no suffix"
+        raise SubmissionError(
+            f"--out {args.out}: dataset '{name}' submits {fmt.description}, a {fmt.suffix} file; got {got}"
+        )
     dataset, preds = _scored(args)
-    records = []
     with progress_bar() as bar:
         task = bar.add_task("predict", total=len(dataset))
-        for batch, pred in preds:
-            records.extend(submission_records(pred, batch))
-            bar.advance(task, batch.size)
-    write_submission(args.out, records)
-    console.print(f"{len(records)} predictions written to {args.out}")
+        count = fmt.write(args.out, _advancing(preds, bar, task), dataset.config)
+    console.print(
+        f"{count} predictions written to {args.out} ({fmt.description})", soft_wrap=True, highlight=False
+    )
     return 0
 
 

@@ -18,7 +18,7 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
-from predzoo.commands.checks import check_model, check_training_args
+from predzoo.commands.checks import check_dataroot_folder, check_model, check_training_args
 from predzoo.commands.data import progress_bar, synth_progress
 from predzoo.errors import PredzooError
 from predzoo.training.budgets import BUDGETS, budget
@@ -204,9 +204,7 @@ def run_command(args: argparse.Namespace) -> int:
 
     check_training_args(args)
     check_model(args.encoder, args.decoder)
-    if args.dataroot is not None and not args.dataroot.is_dir():
-        what = "is not a folder" if args.dataroot.exists() else "does not exist"
-        raise PredzooError(f"--dataroot {args.dataroot} {what}")
+    check_dataroot_folder(args.dataroot)
     if len(args.splits.split(",")) != 3:
         raise PredzooError(f"--splits needs three comma-separated split names, got {args.splits!r}")
     with progress_bar() as bar:

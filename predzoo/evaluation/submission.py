@@ -30,6 +30,9 @@ import numpy as np
 from nuscenes.eval.prediction.data_classes import MAX_NUMBER_OF_MODES
 from nuscenes.eval.prediction.data_classes import Prediction as DevkitPrediction
 
+from predzoo.config import SceneConfig
+from predzoo.data.adapter import SubmissionFormat
+from predzoo.data.cache import NUSCENES
 from predzoo.evaluation.maps import global_to_local, local_to_global
 from predzoo.evaluation.metrics import as_numpy, top_modes
 
@@ -99,6 +102,32 @@ def write_submission(path: str | Path, records: Iterable[dict[str, Any]]) -> Pat
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def write_nuscenes_submission(
+    path: Path, scored: Iterable[tuple[Batch, Prediction]], scene: SceneConfig
+) -> int:
+    """The nuScenes submission JSON of ``(batch, prediction)`` pairs (the :data:`SubmissionFormat` writer);
+    the number of records written."""
+    records = [r for batch, pred in scored for r in submission_records(pred, batch)]
+    write_submission(path, records)
+    return len(records)
+
+
+#: ``predzoo submit``'s default: the nuScenes prediction challenge's JSON
+NUSCENES_SUBMISSION = SubmissionFormat(
+    ".json", "the nuScenes prediction challenge's submission JSON", write_nuscenes_submission
+)
+
+
+def submission_format(dataset: str) -> SubmissionFormat:
+    """The challenge submission of ``dataset``: nuScenes' JSON, or what its adapter declares
+    (:meth:`~predzoo.data.adapter.DatasetAdapter.submission_format`; a :class:`SubmissionError` if none)."""
+    if dataset == NUSCENES:
+        return NUSCENES_SUBMISSION
+    from predzoo.registry import get_dataset_cls
+
+    return get_dataset_cls(dataset).submission_format()
 
 
 def read_submission(path: str | Path) -> list[DevkitPrediction]:
