@@ -250,3 +250,259 @@ def test_scenario_writer_round_trips_through_av2(tmp_path):
     static_map = ArgoverseStaticMap.from_json(folder / "log_map_archive_one.json")
     assert sorted(static_map.vector_lane_segments) == [1, 2, 3, 4, 5]
     assert static_map.vector_lane_segments[1].successors == [2, 3]
+
+
+# -- submit, evaluate and leaderboard on AV2 ------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def caches(root, tmp_path_factory):
+    """AV2 caches of the fixture: ``train`` (2 scenarios) and ``val`` (3: two plus the missing successor)."""
+    from predzoo.data.cache import prepare
+
+    out = tmp_path_factory.mktemp("av2-caches")
+    for split in ("train", "val"):
+        prepare(root, "", split, out / split, dataset="av2")
+    return out
+
+
+@pytest.fixture(scope="module")
+def trained(caches, tmp_path_factory):
+    """A run trained on the AV2 fixture for one tiny epoch (20 trajectory samples: probabilities tie)."""
+    from predzoo.cli import main
+
+    run = tmp_path_factory.mktemp("av2-run") / "run"
+    args = ["train", "--train-cache", str(caches / "train"), "--val-cache", str(caches / "val")]
+    args += ["--out", str(run), "--budget", "tiny", "--num-samples", "20", "--finetune-epochs", "0"]
+    assert main(args) == 0
+    return run
+
+
+def val_batch(caches):
+    from predzoo.data.batch import collate
+    from predzoo.data.dataset import CacheDataset
+
+    ds = CacheDataset(caches / "val")
+    return collate([ds[i] for i in range(len(ds))])
+
+
+def observed_pose(root, scenario_id: str) -> tuple[np.ndarray, float]:
+    """The focal track's city position and heading at the last observed step, read by av2 (not the cache)."""
+    from av2.datasets.motion_forecasting.scenario_serialization import load_argoverse_scenario_parquet
+
+    scenario = load_argoverse_scenario_parquet(root / "val" / scenario_id / f"scenario_{scenario_id}.parquet")
+    focal = next(t for t in scenario.tracks if t.track_id == scenario.focal_track_id)
+    state = next(s for s in focal.object_states if s.timestep == 49)
+    return np.array(state.position, np.float64), float(state.heading)
+
+
+def to_city(local: np.ndarray, xy: np.ndarray, heading: float) -> np.ndarray:
+    """Agent frame (heading along +y, left along −x) to the city frame: turn by heading − π/2, then shift."""
+    a = heading - math.pi / 2
+    rot = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+    return np.asarray(local, np.float64) @ rot.T + xy
+
+
+def read_back(path):
+    from av2.datasets.motion_forecasting.eval.submission import ChallengeSubmission
+
+    return ChallengeSubmission.from_parquet(path).predictions
+
+
+def test_submission_parquet_reads_back_in_the_city_frame_top6_renormalised(caches, tmp_path):
+    from predzoo_plugins.datasets.av2.submission import write_av2_submission
+
+    from predzoo.data.dataset import CacheDataset
+    from predzoo.data.scene import AgentFrame
+
+    batch = val_batch(caches)
+    b = batch.size
+    assert b == 3
+    # poses of any heading (the fixture's focal track heads north, where a wrong turn would not show)
+    batch.origin = torch.tensor([[1000.0, 2000.0, 0.3], [-512.25, 77.5, -2.4], [3.0, -4.0, math.pi]])
+    g = torch.Generator().manual_seed(0)
+    traj = torch.randn(b, 10, 60, 2, generator=g).cumsum(2)
+    probs = torch.tensor(
+        [
+            [0.05, 0.3, 0.1, 0.2, 0.1, 0.05, 0.05, 0.05, 0.05, 0.05],  # ties, also at the 6/7 cut
+            [0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 0.07, 0.08, 0.09, 0.55],  # least likely first
+            [0.0] * 10,  # no mass: uniform over the 6
+        ]
+    )
+    pred = Prediction(traj=traj, probs=probs)
+    n = write_av2_submission(tmp_path / "sub.parquet", [(batch, pred)], CacheDataset(caches / "val").config)
+    assert n == 3 and not list(tmp_path.glob(".*tmp"))
+    got = read_back(tmp_path / "sub.parquet")
+    assert sorted(got) == ["bad-succ", "fixture-val-0", "fixture-val-1"]
+    for i, token in enumerate(batch.tokens):
+        sid = batch.map_names[i]
+        p, tracks = got[sid]
+        assert token == f"focal_{sid}" and list(tracks) == ["focal"]
+        order = np.argsort(-probs[i].numpy(), kind="stable")[:6]  # predzoo's ranking: ties in decoder order
+        top = probs[i].numpy()[order].astype(np.float64)
+        want_p = top / top.sum() if top.sum() > 0 else np.full(6, 1 / 6)
+        np.testing.assert_allclose(p, want_p, rtol=0, atol=1e-12)
+        assert np.all(np.diff(p) < 0)
+        x, y, yaw = batch.origin[i].tolist()
+        want = to_city(traj[i, order].numpy(), np.array([x, y]), yaw)
+        assert tracks["focal"].shape == (6, 60, 2)
+        np.testing.assert_allclose(tracks["focal"], want, rtol=0, atol=1e-6)
+        # and the adapter's own frame maps them back onto the predictions
+        local = AgentFrame(np.array([x, y]), yaw).to_local(tracks["focal"])
+        np.testing.assert_allclose(local, traj[i, order].numpy(), rtol=0, atol=1e-6)
+
+
+def test_submitted_ground_truth_is_the_scenarios_own_future(caches, root, tmp_path):
+    from av2.datasets.motion_forecasting.scenario_serialization import load_argoverse_scenario_parquet
+    from predzoo_plugins.datasets.av2.submission import write_av2_submission
+
+    from predzoo.data.dataset import CacheDataset
+
+    batch = val_batch(caches)
+    pred = Prediction(traj=batch.target_future[:, None], probs=torch.ones(batch.size, 1))
+    write_av2_submission(tmp_path / "gt.parquet", [(batch, pred)], CacheDataset(caches / "val").config)
+    got = read_back(tmp_path / "gt.parquet")
+    for sid in ("fixture-val-0", "bad-succ"):
+        scenario = load_argoverse_scenario_parquet(root / "val" / sid / f"scenario_{sid}.parquet")
+        focal = next(t for t in scenario.tracks if t.track_id == "focal")
+        future = np.array([s.position for s in focal.object_states if s.timestep >= 50])
+        probs, tracks = got[sid]
+        assert probs.tolist() == [1.0]
+        np.testing.assert_allclose(tracks["focal"][0], future, rtol=0, atol=1e-4)  # float32 cache
+
+
+def test_submit_and_evaluate_a_trained_run_on_av2(trained, caches, root, tmp_path, capsys):
+    from predzoo_plugins.datasets.av2.evaluation import AV2Metrics
+
+    from predzoo.checkpoints import load_model
+    from predzoo.cli import main
+    from predzoo.data.dataset import CacheDataset, make_loader
+    from predzoo.evaluation.evaluate import predictions
+    from predzoo.evaluation.metrics import top_modes
+
+    val = caches / "val"
+    # the dataset comes from the cache's manifest; --dataset av2 only agrees with it
+    assert (
+        main(["submit", "--run", str(trained), "--cache", str(val), "--out", str(tmp_path / "a.parquet")])
+        == 0
+    )
+    args = ["submit", "--dataset", "av2", "--run", str(trained), "--cache", str(val)]
+    assert main([*args, "--out", str(tmp_path / "b.parquet")]) == 0
+    assert "3 predictions written" in capsys.readouterr().out
+
+    model, ckpt = load_model(trained)
+    ((batch, pred),) = list(predictions(model, make_loader(CacheDataset(val), 32), seed=ckpt["run"]["seed"]))
+    traj, _ = top_modes(pred.traj, pred.probs, 6)
+    got = read_back(tmp_path / "a.parquet")
+    assert got.keys() == read_back(tmp_path / "b.parquet").keys() == set(batch.map_names)
+    for i, sid in enumerate(batch.map_names):
+        probs, tracks = got[sid]
+        assert list(tracks) == ["focal"] and len(probs) == 6 and probs.sum() == pytest.approx(1.0)
+        xy, heading = observed_pose(root, sid)
+        np.testing.assert_allclose(tracks["focal"], to_city(traj[i], xy, heading), rtol=0, atol=1e-6)
+
+    ev = ["evaluate", "--dataset", "av2", "--run", str(trained), "--cache", str(val), "--dataroot", str(root)]
+    assert main([*ev, "--json"]) == 0
+    out = capsys.readouterr().out
+    metrics = json.loads(out[out.index("{") : out.rindex("}") + 1])
+    bench = AV2Metrics()
+    bench.update(pred, batch)
+    for name, value in bench.compute().items():
+        assert metrics[name] == pytest.approx(value, abs=1e-9), name
+    assert "OffRoadRate" in metrics and "minADE_10" in metrics
+    assert not (trained / "metrics.json").exists()  # evaluate scores, it does not rewrite the run
+    assert main(ev) == 0
+    header = next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("| Model"))
+    assert [c.strip() for c in header.strip("|").split("|")][1:] == list(AV2Adapter.table_metrics)
+    # without the dataroot: predzoo's metrics, and one line saying what is missing
+    assert main(["evaluate", "--run", str(trained), "--cache", str(val), "--json"]) == 0
+    captured = capsys.readouterr()
+    assert "brier-minFDE_6" not in captured.out and "minADE_10" in captured.out
+    assert "no --dataroot" in captured.err
+
+
+@pytest.fixture(scope="module")
+def nuscenes_cache(fixture_root, tmp_path_factory):
+    from predzoo.data.cache import prepare
+    from predzoo.data.fixture import VERSION
+
+    out = tmp_path_factory.mktemp("nus") / "cache"
+    prepare(fixture_root, VERSION, "mini_val", out, limit=2)
+    return out
+
+
+def one_line_error(capsys) -> str:
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "\n" not in err, err
+    return err
+
+
+@pytest.mark.parametrize(
+    ("args", "cache", "out", "message"),
+    [
+        (
+            ["submit", "--dataset", "nuscenes"],
+            "nuscenes",
+            "sub.parquet",
+            "dataset 'nuscenes' submits the nuScenes prediction challenge's submission JSON, a .json file; "
+            "got '.parquet'",
+        ),
+        (["submit"], "av2", "sub.json", "dataset 'av2' submits the AV2 challenge parquet"),
+        (["submit"], "av2", "sub", "a .parquet file; got no suffix"),
+        (["submit", "--dataset", "av2"], "nuscenes", "sub.parquet", "was prepared from dataset 'nuscenes'"),
+        (["evaluate", "--dataset", "nuscenes"], "av2", None, "was prepared from dataset 'av2'"),
+        (
+            ["submit", "--dataset", "av3"],
+            "av2",
+            "sub.parquet",
+            "unknown dataset 'av3' (known: av2, nuscenes)",
+        ),
+    ],
+)
+def test_bad_submit_and_evaluate_input_is_one_line_before_the_model_loads(
+    args, cache, out, message, caches, nuscenes_cache, tmp_path, capsys
+):
+    from predzoo.cli import main
+
+    path = caches / "val" if cache == "av2" else nuscenes_cache
+    argv = [*args, "--run", str(tmp_path / "no-such-run"), "--cache", str(path)]
+    if out:
+        argv += ["--out", str(tmp_path / out)]
+    assert main(argv) == 1
+    assert message in one_line_error(capsys)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.fixture
+def no_submission_dataset():
+    """A registered dataset ``nosub``: AV2's scenarios, but no submission format (the default)."""
+    from predzoo import hookimpl
+    from predzoo.data.adapter import DatasetAdapter
+    from predzoo.registry import get_plugin_manager, reset_plugin_manager
+    from predzoo.registry.plugin_manager import PluginInfo
+
+    class NoSubmission(AV2Adapter):
+        name = "nosub"
+        submission_format = DatasetAdapter.__dict__["submission_format"]  # the default, unbound
+
+    class Plugin:
+        @hookimpl
+        def predzoo_register_datasets(self):
+            return [NoSubmission]
+
+    reset_plugin_manager()
+    get_plugin_manager().add_plugin(Plugin(), PluginInfo("test-nosub", __name__))
+    yield
+    reset_plugin_manager()
+
+
+def test_a_dataset_without_a_submission_format_is_one_line(no_submission_dataset, root, tmp_path, capsys):
+    from predzoo.cli import main
+    from predzoo.data.cache import prepare
+
+    prepare(root, "", "val", tmp_path / "cache", dataset="nosub", limit=1)
+    args = ["submit", "--run", str(tmp_path / "no-such-run"), "--cache", str(tmp_path / "cache")]
+    assert main([*args, "--out", str(tmp_path / "sub.parquet")]) == 1
+    err = one_line_error(capsys)
+    assert "dataset 'nosub' has no challenge submission format" in err
+    assert not (tmp_path / "sub.parquet").exists()

@@ -37,7 +37,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from predzoo.config import SceneConfig
-from predzoo.data.adapter import DatasetAdapter
+from predzoo.data.adapter import DatasetAdapter, SubmissionFormat
 from predzoo.data.annotations import PEDESTRIAN, VEHICLE, motion_states
 from predzoo.data.lane_graph import MapLaneGraph, centerline_poses
 from predzoo.data.scene import AgentFrame, SkipSample, assemble_sample, history_features, inside_extent
@@ -180,6 +180,17 @@ class AV2Adapter(DatasetAdapter):
         from predzoo_plugins.datasets.av2.evaluation import AV2Metrics
 
         return AV2Metrics()
+
+    @classmethod
+    def submission_format(cls) -> SubmissionFormat:
+        """The challenge parquet of ``ChallengeSubmission`` (:mod:`.submission`): each focal track's top 6
+        modes in the city frame."""
+        require_av2()
+        from predzoo_plugins.datasets.av2.submission import write_av2_submission
+
+        return SubmissionFormat(
+            ".parquet", "the AV2 challenge parquet (ChallengeSubmission)", write_av2_submission
+        )
 
     # -- splits ----------------------------------------------------------------------------------------
     def split_tokens(self, split: str) -> list[str]:
