@@ -506,3 +506,82 @@ def test_a_dataset_without_a_submission_format_is_one_line(no_submission_dataset
     err = one_line_error(capsys)
     assert "dataset 'nosub' has no challenge submission format" in err
     assert not (tmp_path / "sub.parquet").exists()
+
+
+LEADERBOARD_REGISTRY = """
+[encoder.gat2]
+graph_layer = "gat"
+num_layers = 2
+
+[decoder.pgp]
+train_samples = 20
+eval_samples = 20
+
+[leaderboard.av2_fixture]
+caption = "PGP on the AV2 fixture"
+metrics = ["minADE_5", "minADE_10", "MissRate_2_5", "OffRoadRate"]
+rows = [{ encoder = "gat2", decoder = "pgp", label = "PGP" }]
+"""
+
+
+@pytest.fixture
+def leaderboard_args(root, tmp_path, monkeypatch):
+    monkeypatch.setenv("PREDZOO_HOME", str(tmp_path / "home"))
+    registry = tmp_path / "registry.toml"
+    registry.write_text(LEADERBOARD_REGISTRY)
+    return ["leaderboard", "--registry", str(registry), "--tables", "av2_fixture", "--budget", "tiny"]
+
+
+def test_leaderboard_dry_run_keys_its_runs_by_dataset_and_checks_names_first(
+    leaderboard_args, no_submission_dataset, root, tmp_path, capsys, monkeypatch
+):
+    from predzoo.cli import main
+
+    out = tmp_path / "lb"
+    keys = {}
+    for dataset in ("av2", "nosub", "nuscenes"):  # nosub: AV2's scenarios and horizon, another name
+        argv = [*leaderboard_args, "--dataset", dataset, "--dataroot", str(root), "--out", str(out)]
+        assert main([*argv, "--dry-run"]) == 0
+        (line,) = [ln for ln in capsys.readouterr().out.splitlines() if "seed0" in ln]
+        name, keys[dataset], state = line.split(maxsplit=2)
+        assert name == "gat2-pgp-seed0" and state == "to train"
+    assert len(set(keys.values())) == 3  # another dataset is another run folder
+    assert main([*leaderboard_args, "--dataset", "av3", "--dataroot", str(root), "--out", str(out)]) == 1
+    assert "unknown dataset 'av3' (known: av2, nosub, nuscenes); did you mean 'av2'?" in one_line_error(
+        capsys
+    )
+    # without --dataroot: SUMO-town in the dataset's format (its writer is tested in test_av2_sumo_town.py)
+    from predzoo import pipeline
+
+    asked = []
+
+    def sumo_town(preset, seed, progress=None, dataset="nuscenes"):
+        asked.append((preset, dataset))
+        return pipeline.DataSource(root, "v1.0-trainval", dataset=dataset)
+
+    monkeypatch.setattr(pipeline, "sumo_town", sumo_town)
+    argv = [*leaderboard_args, "--dataset", "av2", "--preset", "tiny", "--out", str(out), "--dry-run"]
+    assert main(argv) == 0
+    assert asked == [("tiny", "av2")] and keys["av2"] in capsys.readouterr().out
+    missing = tmp_path / "no-such-root"
+    assert main([*leaderboard_args, "--dataset", "av2", "--dataroot", str(missing), "--out", str(out)]) == 1
+    assert f"--dataroot {missing} does not exist" in one_line_error(capsys)
+    assert not out.exists() and not (tmp_path / "home").exists()
+
+
+@pytest.mark.slow
+def test_tiny_leaderboard_on_the_av2_fixture_scores_by_av2(leaderboard_args, root, tmp_path):
+    from predzoo.cli import main
+
+    out = tmp_path / "lb"
+    argv = [*leaderboard_args, "--dataset", "av2", "--dataroot", str(root), "--out", str(out)]
+    argv += ["--pretrain-epochs", "1", "--finetune-epochs", "0", "--workers", "1"]
+    assert main(argv) == 0
+    (run_dir,) = (out / "runs").glob("gat2-pgp-seed0-*")
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    # the worker scored the AV2 cache with AV2's own metrics: the dataset reached it through the plan
+    assert metrics["run"]["future_steps"] == 60 and metrics["samples"] == 3
+    for name in ("minFDE_6", "brier-minFDE_6", "MissRate_2_6"):
+        assert name in metrics["metrics"]
+    assert json.loads((out / "runs.json").read_text())["plan"]["data"]["dataset"] == "av2"
+    assert "av2 `" in (out / "leaderboard.md").read_text()

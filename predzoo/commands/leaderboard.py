@@ -19,6 +19,7 @@ Examples::
     predzoo leaderboard --executor ray --ray-address head:6379 --cpus-per-run 2 --seeds 3
     # the paper's setting: real nuScenes (prediction-challenge splits) and a GPU
     predzoo leaderboard --dataroot /data/nuscenes --version v1.0-trainval --budget paper --device cuda --seeds 3
+    predzoo leaderboard --dataset av2 --dataroot /data/av2 --budget full --device cuda
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from typing import Any
 from rich.console import Console
 from rich.markdown import Markdown
 
-from predzoo.commands.checks import check_leaderboard_args, check_training_args
+from predzoo.commands.checks import check_dataroot_folder, check_leaderboard_args, check_training_args
 from predzoo.commands.data import progress_bar
 from predzoo.commands.run import add_sample_flags, sample_counts
 from predzoo.errors import PredzooError
@@ -111,8 +112,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="DIR",
         help="join the outputs of several shards into --out and write the tables (trains nothing)",
     )
+    p.add_argument("--dataroot", type=Path, default=None, help="the dataset's dataroot (default: SUMO-town)")
     p.add_argument(
-        "--dataroot", type=Path, default=None, help="nuScenes-format dataroot (default: SUMO-town)"
+        "--dataset",
+        default="nuscenes",
+        help="nuscenes (the devkit's format) or a dataset plugin: av2; without --dataroot, SUMO-town in its format",
     )
     p.add_argument("--version", default="v1.0-trainval", help="table version under --dataroot")
     p.add_argument(
@@ -148,14 +152,13 @@ def _source(args: argparse.Namespace) -> tuple[Any, str | None]:
                 args.preset,
                 0,
                 progress=lambda stage, f: bar.update(task, completed=f, description=f"SUMO-town: {stage}"),
+                dataset=args.dataset,
             )
         return source, args.preset
     names = args.splits.split(",")
     if len(names) != 3:
         raise PredzooError(f"--splits needs three comma-separated split names, got {args.splits!r}")
-    if not args.dataroot.exists():
-        raise PredzooError(f"--dataroot {args.dataroot} does not exist")
-    return pipeline.DataSource(args.dataroot, args.version, *names), None
+    return pipeline.DataSource(args.dataroot, args.version, *names, dataset=args.dataset), None
 
 
 def _summary(out: Path, records: list[Any], written: dict[str, Path]) -> int:
@@ -192,6 +195,7 @@ def leaderboard_command(args: argparse.Namespace) -> int:
         return _summary(args.out, records, written)
 
     check_training_args(args)
+    check_dataroot_folder(args.dataroot)
     check_leaderboard_args(args)
     shard = parse_shard(args.shard)
     source, preset = _source(args)

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from predzoo.data.cache import NUSCENES
 from predzoo.errors import PredzooError, did_you_mean
 from predzoo.leaderboard_rows import LeaderboardRow, LeaderboardTable
 from predzoo.pipeline import DataSource
@@ -60,6 +61,8 @@ class DataSpec:
     test: str
     #: the SUMO-town preset it was simulated from, or ``None`` for a user's dataroot.
     preset: str | None = None
+    #: ``nuscenes`` or a dataset plugin's name (``av2``); SUMO-town is written in either format.
+    dataset: str = NUSCENES
 
     @classmethod
     def of(cls, source: DataSource, preset: str | None = None) -> DataSpec:
@@ -70,10 +73,20 @@ class DataSpec:
             source.select,
             source.test,
             preset,
+            source.dataset,
         )
 
     def source(self) -> DataSource:
-        return DataSource(Path(self.dataroot), self.version, self.train, self.select, self.test)
+        return DataSource(
+            Path(self.dataroot), self.version, self.train, self.select, self.test, dataset=self.dataset
+        )
+
+    @property
+    def key(self) -> list[str]:
+        """What of the data a run's key sees; the dataset only when not nuScenes, so the runs of a
+        nuScenes leaderboard keep the keys (and folders) they had before datasets were plugins."""
+        key = [self.dataroot, self.version, *self.splits]
+        return key if self.dataset == NUSCENES else [*key, self.dataset]
 
     @property
     def splits(self) -> tuple[str, str, str]:
@@ -364,7 +377,13 @@ def _hash(payload: Any) -> str:
 def resolve_run(
     presets: Presets, data: DataSpec, encoder: str, decoder: str, seed: int, fields: dict[str, Any]
 ) -> Run:
-    """The run of one combination; an unknown preset or a bad option becomes a run that failed to build."""
+    """The run of one combination; an unknown preset or a bad option becomes a run that failed to build.
+
+    Its config has the dataset's horizon as ``train`` sets it from the cache (AV2: 60 future points), so
+    the finished run's ``metrics.json`` holds this very config and is found again.
+    """
+    from predzoo.checkpoints import with_cache_horizon
+    from predzoo.data.cache import default_scene
     from predzoo.training.config import RunConfig
 
     try:
@@ -381,6 +400,7 @@ def resolve_run(
             )
         enc, dec = presets.encoder(encoder), presets.decoder(decoder)
         config = RunConfig.from_dict({**fields, "encoder": encoder, "decoder": decoder, "seed": seed})
+        config = with_cache_horizon(config, default_scene(data.dataset).future_steps)
         provenance = _provenance(presets, encoder, decoder)
     except PredzooError as exc:
         key = _hash({"encoder": encoder, "decoder": decoder, "seed": seed, "unbuildable": True})
@@ -391,7 +411,7 @@ def resolve_run(
             "digest": digest,
             "encoder": dataclasses.asdict(enc.config),
             "decoder": {"plugin": dec.plugin, "options": dec.options},
-            "data": [data.dataroot, data.version, *data.splits],
+            "data": data.key,
         }
     )
     return Run(encoder, decoder, seed, key, config.to_dict(), None, digest, provenance)

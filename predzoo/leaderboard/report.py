@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from predzoo import __version__
+from predzoo.data.cache import NUSCENES
 from predzoo.errors import PredzooError
 from predzoo.evaluation.metrics import summarize
 from predzoo.evaluation.per_target import PER_TARGET, load_per_target
@@ -307,6 +308,8 @@ def _settings(plan: Plan, shards: Sequence[str]) -> list[str]:
     data = f"`{d.dataroot}` ({d.version}; train `{d.train}`, model selection `{d.select}`, test `{d.test}`)"
     if d.preset:
         data = f"SUMO-town `{d.preset}`: {data}"
+    if d.dataset != NUSCENES:
+        data = f"{d.dataset} {data}"
     over = ", ".join(f"{k}={v}" for k, v in sorted(plan.overrides.items()))
     lines = [
         f"- data: {data}",
