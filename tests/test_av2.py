@@ -371,6 +371,21 @@ def test_submitted_ground_truth_is_the_scenarios_own_future(caches, root, tmp_pa
         np.testing.assert_allclose(tracks["focal"][0], future, rtol=0, atol=1e-4)  # float32 cache
 
 
+def test_a_cache_of_another_horizon_is_refused_before_any_prediction(tmp_path):
+    from predzoo_plugins.datasets.av2.submission import write_av2_submission
+
+    from predzoo.config import SceneConfig
+    from predzoo.errors import SubmissionError
+
+    def never():
+        raise AssertionError("predicted before the scene was checked")
+        yield
+
+    with pytest.raises(SubmissionError, match="takes 60 future points at 10 Hz; this cache has 12 at 2 Hz"):
+        write_av2_submission(tmp_path / "sub.parquet", never(), SceneConfig())
+    assert not list(tmp_path.iterdir())
+
+
 def test_submit_and_evaluate_a_trained_run_on_av2(trained, caches, root, tmp_path, capsys):
     from predzoo_plugins.datasets.av2.evaluation import AV2Metrics
 
