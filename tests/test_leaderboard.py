@@ -623,3 +623,22 @@ def test_ray_executor_gives_the_process_pools_numbers_reuses_and_reports_failure
     )
     assert all(r.reused for r in again if r.state == "done")
     assert {r.name for r in again if r.state == "failed"} == {r.name for r in records if r.state == "failed"}
+
+
+def test_the_standard_budget_trains_three_seeds_with_a_step_decay(
+    env, data, fixture_root, registry, tmp_path, capsys
+):
+    base = ["leaderboard", "--registry", str(registry), "--dataroot", str(fixture_root), "--version", VERSION]
+    base += ["--splits", ",".join(SPLITS), "--out", str(tmp_path / "lb"), "--tables", "decoder", "--dry-run"]
+    assert main([*base, "--budget", "standard"]) == 0
+    out = capsys.readouterr().out
+    assert all(f"gat2-pgp-seed{s}" in out for s in range(3)) and "seed3" not in out
+    assert main([*base, "--budget", "quick"]) == 0
+    assert "seed1" not in capsys.readouterr().out
+    assert main([*base, "--budget", "standard", "--seeds", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "gat2-pgp-seed1" in out and "seed2" not in out
+    config = (
+        build_plan(data, budget="standard", registry=ROOT / "registry.toml", extra_rows=[]).runs[0].config
+    )
+    assert config["lr_step_epochs"] == 10 and config["lr_gamma"] == 0.5 and config["finetune_epochs"] == 30

@@ -59,14 +59,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--budget",
         default="quick",
-        help="training budget: tiny (smoke test), quick (2 CPU cores), full (workstation), "
+        help="training budget: tiny (smoke test), quick (2 CPU cores), standard (the committed tables, "
+        "3 seeds), full (workstation), "
         "paper (the paper's schedule, for real nuScenes on a GPU); default quick",
     )
     p.add_argument(
         "--seeds",
         type=int,
-        default=1,
-        help="seeds per combination; cells show mean ± 95 %% interval, and comparisons decide only with 2 or more",
+        default=None,
+        help="seeds per combination (default 3 for the standard budget, else 1); cells show mean ± 95 %% "
+        "interval, and comparisons decide only with 2 or more",
     )
     p.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
     p.add_argument(
@@ -195,6 +197,10 @@ def leaderboard_command(args: argparse.Namespace) -> int:
         return _summary(args.out, records, written)
 
     check_training_args(args)
+    if args.seeds is None:
+        from predzoo.training.budgets import default_seeds
+
+        args.seeds = default_seeds(args.budget)
     check_dataroot_folder(args.dataroot)
     check_leaderboard_args(args)
     shard = parse_shard(args.shard)
