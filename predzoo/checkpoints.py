@@ -89,9 +89,18 @@ def build_model(run: RunConfig) -> Predictor:
     return build_predictor(run.encoder, run.decoder, **options)
 
 
-def load_model(run_dir: str | Path, which: str = BEST) -> tuple[Predictor, dict[str, Any]]:
-    """The model of a run folder with the weights of ``best.pt`` (or ``last.pt``), and its checkpoint."""
+def load_model(
+    run_dir: str | Path, which: str = BEST, decoder_options: dict[str, Any] | None = None
+) -> tuple[Predictor, dict[str, Any]]:
+    """The model of a run folder with the weights of ``best.pt`` (or ``last.pt``), and its checkpoint.
+
+    :param decoder_options: decoder config fields to set on top of the run's own (checked like the run's;
+        for inference-time options such as ``lane_filter_dist``). The returned checkpoint is unchanged.
+    """
     ckpt = load_checkpoint(Path(run_dir) / which)
-    model = build_model(RunConfig.from_dict(ckpt["run"]))
+    run = RunConfig.from_dict(ckpt["run"])
+    if decoder_options:
+        run = dataclasses.replace(run, decoder_options={**run.decoder_options, **decoder_options})
+    model = build_model(run)
     model.load_state_dict(ckpt["model"])
     return model, ckpt

@@ -73,7 +73,7 @@ class GoalsLVDecoder(SamplingDecoder):
             + goal_part  # padded nodes encode to exactly 0
         )
         samples = self.trajectory.tail_from(pre).view(b, s, c.future_steps, 2)
-        pred = self.summarise(samples, generator)
+        pred = self.summarise(samples, generator, enc)
         pred.aux.update(goal_log_probs=goal_log_probs, goals=goals)
         return pred
 

@@ -43,7 +43,7 @@ class LVOnlyDecoder(SamplingDecoder):
         context = self.attention(enc.motion, enc.nodes, enc.node_mask)
         z = latent_samples(b, s, c.latent_dim, context, generator)
         samples = self.trajectory(enc.motion[:, None], context[:, None], z)
-        return self.summarise(samples.view(b, s, c.future_steps, 2), generator)
+        return self.summarise(samples.view(b, s, c.future_steps, 2), generator, enc)
 
 
 @hookimpl

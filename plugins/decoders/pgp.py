@@ -9,6 +9,8 @@ gives K = 10 modes.
 Pre-training (``Predictor.set_stage("pretrain")``) passes the targets to ``forward``, which then decodes
 along the ground-truth traversal instead of sampled ones (rows without one fall back to sampling).
 Loss: winner-takes-all ADE on the modes + ``bc_weight`` × behaviour cloning (paper eq. 6).
+At evaluation, ``lane_filter_dist`` (off by default; :mod:`predzoo.model.decoding`) can leave the samples
+that stray from every lane out of the K-means.
 """
 
 from __future__ import annotations
@@ -91,7 +93,7 @@ class PGPDecoder(SamplingDecoder):
         if self.latent_dim:
             pre = pre + head.project(2, latent_samples(b, s, self.latent_dim, pre, generator))
         samples = self.trajectory.tail_from(pre).view(b, s, c.future_steps, 2)
-        pred = self.summarise(samples, generator)
+        pred = self.summarise(samples, generator, enc)
         pred.traversals = traversals
         pred.aux["policy"] = policy
         return pred

@@ -20,12 +20,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--cache", type=Path, required=True, help="prepared cache of the split to score")
     ev.add_argument("--dataroot", type=Path, default=None, help="for OffRoadRate and lanes_10 (the maps)")
     ev.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    add_decoder_option_flag(ev)
     ev.set_defaults(func=evaluate_command)
 
     sm = sub.add_parser("submit", help="write the prediction challenge's submission JSON (global frame)")
     sm.add_argument("--run", type=Path, required=True)
     sm.add_argument("--cache", type=Path, required=True)
     sm.add_argument("--out", type=Path, required=True, help="submission file to write")
+    add_decoder_option_flag(sm)
     sm.set_defaults(func=submit_command)
 
     sh = sub.add_parser("show", help="render samples of a cache (and a run's predictions) as PNGs")
@@ -33,7 +35,34 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     sh.add_argument("--index", type=int, nargs="+", default=[0], help="sample indices")
     sh.add_argument("--run", type=Path, default=None, help="draw this run's predictions too")
     sh.add_argument("--out", type=Path, default=Path("plots"), help="folder for the PNGs")
+    add_decoder_option_flag(sh)
     sh.set_defaults(func=show_command)
+
+
+def add_decoder_option_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--decoder-option",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="set a decoder config field for this evaluation (repeatable; VALUE is JSON, e.g. "
+        "lane_filter_dist=2.0 or lane_filter_dist=null)",
+    )
+
+
+def decoder_options(pairs: list[str]) -> dict[str, object]:
+    """``["lane_filter_dist=2.0", "ranking=ward"]`` → ``{"lane_filter_dist": 2.0, "ranking": "ward"}``:
+    each value read as JSON, else kept as a string."""
+    out: dict[str, object] = {}
+    for pair in pairs:
+        name, sep, value = pair.partition("=")
+        if not sep or not name.strip():
+            raise PredzooError(f"--decoder-option expects NAME=VALUE, got {pair!r}")
+        try:
+            out[name.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            out[name.strip()] = value
+    return out
 
 
 def _scored(args: argparse.Namespace):
@@ -41,7 +70,7 @@ def _scored(args: argparse.Namespace):
     from predzoo.evaluation.evaluate import predictions
     from predzoo.evaluation.report import load_model
 
-    model, ckpt = load_model(args.run)
+    model, ckpt = load_model(args.run, decoder_options=decoder_options(args.decoder_option))
     dataset = CacheDataset(args.cache)
     return dataset, predictions(model, make_loader(dataset, 32), seed=ckpt["run"]["seed"])
 
@@ -94,7 +123,7 @@ def show_command(args: argparse.Namespace) -> int:
     if args.run is not None:
         from predzoo.evaluation.report import load_model
 
-        model, _ = load_model(args.run)
+        model, _ = load_model(args.run, decoder_options=decoder_options(args.decoder_option))
     args.out.mkdir(parents=True, exist_ok=True)
     for i in args.index:
         batch = collate([dataset[i]])

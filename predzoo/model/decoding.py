@@ -23,20 +23,36 @@ scores are ``(1 / rank) / Σ (1 / rank)``. That is ``ranking="ward"`` here, batc
 runs it per sample on the CPU, on K-means centres of every third point; here on the full centres). Either
 way modes come out most likely first, and the order is a total order, so metrics and the submission keep
 it as it is.
+
+Off-lane samples (``SamplingConfig.lane_filter_dist``, off by default). The paper (§4.3) clusters every
+sampled trajectory and credits its low off-road rate to conditioning on traversals alone; the reference
+(``cluster_traj`` in nachiket92/PGP ``models/decoders/utils.py``) likewise K-means-clusters all of them
+and outputs the plain cluster means. Neither filters samples. predzoo offers it as an inference-time
+option: a sample with any point farther than ``lane_filter_dist`` metres from every lane pose of the
+input graph (the node poses the encoder read, not the evaluation's drivable-area mask) gets weight 0 in
+the K-means, so the modes and their probabilities describe the samples that stay near a lane. When fewer
+than ``lane_filter_min_keep`` of a row's samples pass (and never fewer than K), the ones nearest the lanes
+are kept instead. Why (issue 9, SUMO-town quick, quick-budget gat2 + pgp): the off-road modes are not
+made by averaging routes (the raw samples are off-road about as often as the modes, and a cluster's
+medoid no more on the road than its mean) but by samples that drift off their own traversal, even when
+decoding along the ground-truth one; the lane graph is the one input that says where that happens.
+Only in eval mode: training is the paper's.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
 import torch
 from torch import Tensor
 
+from predzoo.errors import PluginError
 from predzoo.model.base import Decoder
 from predzoo.model.kmeans import batched_kmeans, cluster_means
 from predzoo.model.layers import random_like
-from predzoo.model.types import Prediction, Targets
+from predzoo.model.types import EncoderOutput, Prediction, Targets
 
 
 @dataclass(frozen=True)
@@ -58,11 +74,22 @@ class SamplingConfig:
     #: mode probabilities and order: ``"size"`` (cluster size / S, ties broken by spread, then index;
     #: predzoo's reading of the paper) or ``"ward"`` (the reference's Ward-criterion ranks, 1/rank scores).
     ranking: Literal["size", "ward"] = "size"
+    #: in eval mode, leave out of the K-means the samples with a point farther than this many metres
+    #: from every lane pose of the input graph (``None``: cluster every sample, as the paper and the
+    #: reference do). See the module docstring.
+    lane_filter_dist: float | None = None
+    #: with ``lane_filter_dist``: where fewer than this share of a target's samples pass, keep that many
+    #: (at least ``num_modes``), the ones nearest the lanes.
+    lane_filter_min_keep: float = 0.1
 
     def __post_init__(self) -> None:
         for name in ("train_samples", "eval_samples"):
             if getattr(self, name) < self.num_modes:
                 raise ValueError(f"{name} ({getattr(self, name)}) must be >= num_modes ({self.num_modes})")
+        if self.lane_filter_dist is not None and not self.lane_filter_dist > 0:
+            raise ValueError(f"lane_filter_dist ({self.lane_filter_dist}) must be > 0 m, or None for off")
+        if not 0 < self.lane_filter_min_keep <= 1:
+            raise ValueError(f"lane_filter_min_keep ({self.lane_filter_min_keep}) must be in (0, 1]")
 
 
 def displacement(traj: Tensor, future: Tensor) -> Tensor:
@@ -89,28 +116,66 @@ class SamplingDecoder(Decoder):
         """Samples to draw now: the training count in training mode, the evaluation count otherwise."""
         return self.config.train_samples if self.training else self.config.eval_samples
 
-    def summarise(self, samples: Tensor, generator: torch.Generator | None = None) -> Prediction:
-        """Cluster ``samples`` (B, S, F, 2) into K modes, most likely first (see ``config.ranking``)."""
+    def summarise(
+        self, samples: Tensor, generator: torch.Generator | None = None, enc: EncoderOutput | None = None
+    ) -> Prediction:
+        """Cluster ``samples`` (B, S, F, 2) into K modes, most likely first (see ``config.ranking``).
+
+        :param enc: the encoder output the samples were decoded from; needed only for
+            ``config.lane_filter_dist`` (its lane poses), see :meth:`lane_filter`.
+        """
         b, s, f, _ = samples.shape
         k = self.config.num_modes
         flat = samples.reshape(b, s, f * 2)
-        km = batched_kmeans(flat, k, self.config.kmeans_iters, generator)
-        centres, counts = cluster_means(flat, km.labels, k, km.centres)
+        keep = self.lane_filter(samples, enc)
+        weights = None if keep is None else keep.to(flat.dtype)
+        km = batched_kmeans(flat, k, self.config.kmeans_iters, generator, weights)
+        centres, counts = cluster_means(flat, km.labels, k, km.centres, weights)
         if getattr(self.config, "ranking", "size") == "ward":
             rank = ward_ranks(counts.detach(), centres.detach())
             order = rank.argsort(dim=-1)
             scores = 1.0 / (rank.to(centres.dtype) + 1.0)
             probs = scores / scores.sum(-1, keepdim=True)
         else:
-            probs = counts / s
-            order = size_order(counts.detach(), cluster_spread(flat.detach(), km.labels, centres.detach()))
+            probs = counts / (s if weights is None else weights.sum(-1, keepdim=True))
+            spread = cluster_spread(flat.detach(), km.labels, centres.detach(), weights)
+            order = size_order(counts.detach(), spread)
         centres = centres.gather(1, order[..., None].expand(-1, -1, f * 2))
+        # the mode (its rank) each sample went to, for analyses and plots (a filtered-out sample: the
+        # mode nearest to it, which it does not count for)
+        aux = {"mode_counts": counts.gather(1, order), "sample_modes": order.argsort(-1).gather(1, km.labels)}
+        if keep is not None:
+            aux["kept_samples"] = keep
         return Prediction(
-            traj=centres.view(b, k, f, 2),
-            probs=probs.gather(1, order),
-            samples=samples,
-            aux={"mode_counts": counts.gather(1, order)},
+            traj=centres.view(b, k, f, 2), probs=probs.gather(1, order), samples=samples, aux=aux
         )
+
+    def lane_filter(self, samples: Tensor, enc: EncoderOutput | None) -> Tensor | None:
+        """``(B, S)`` bool: the samples K-means keeps under ``config.lane_filter_dist`` (``None``: all).
+
+        Off in training mode and when the option is unset. A sample passes when every point lies within
+        ``lane_filter_dist`` of some lane pose (:func:`lane_distance`); a row where fewer than
+        ``max(K, ceil(lane_filter_min_keep · S))`` pass keeps that many, nearest first; a row without
+        lane poses keeps every sample.
+        """
+        c = self.config
+        dist = getattr(c, "lane_filter_dist", None)
+        if dist is None or self.training:
+            return None
+        if enc is None or enc.node_poses is None or enc.node_pose_mask is None:
+            raise PluginError(
+                f"decoder '{self.name}': lane_filter_dist needs the lane poses of the encoder output "
+                "(EncoderOutput.node_poses / node_pose_mask)"
+            )
+        b, s = samples.shape[:2]
+        far = lane_distance(samples, enc.node_poses, enc.node_pose_mask)  # (B, S)
+        keep = far <= dist
+        least = min(s, max(c.num_modes, math.ceil(c.lane_filter_min_keep * s)))
+        nearest = far.argsort(dim=-1, stable=True)[:, :least]
+        fallback = torch.zeros_like(keep).scatter_(1, nearest, True)
+        keep = torch.where(keep.sum(-1, keepdim=True) >= least, keep, fallback)
+        has_lanes = enc.node_pose_mask.reshape(b, -1).any(-1, keepdim=True)
+        return keep | ~has_lanes
 
     def regression_loss(self, pred: Prediction, targets: Targets) -> Tensor:
         """Winner-takes-all ADE over the non-empty modes, averaged over the batch."""
@@ -124,14 +189,16 @@ class SamplingDecoder(Decoder):
         return {"reg": reg, "total": reg}
 
 
-def cluster_spread(points: Tensor, labels: Tensor, centres: Tensor) -> Tensor:
-    """``(B, K)`` mean squared distance of each cluster's points (B, S, D) to its centre (B, K, D);
-    +inf for an empty cluster, so that it ranks after every non-empty one of the same size."""
+def cluster_spread(points: Tensor, labels: Tensor, centres: Tensor, weights: Tensor | None = None) -> Tensor:
+    """``(B, K)`` mean squared distance of each cluster's points (B, S, D) to its centre (B, K, D),
+    weighted by ``weights`` (B, S) where given; +inf for an empty cluster, so that it ranks after every
+    non-empty one of the same size."""
     b, s, d = points.shape
     k = centres.shape[1]
     sq = (points - centres.gather(1, labels[..., None].expand(b, s, d))).square().sum(-1)  # (B, S)
-    total = sq.new_zeros(b, k).scatter_add_(1, labels, sq)
-    n = sq.new_zeros(b, k).scatter_add_(1, labels, torch.ones_like(sq))
+    w = torch.ones_like(sq) if weights is None else weights.to(sq.dtype)
+    total = sq.new_zeros(b, k).scatter_add_(1, labels, sq * w)
+    n = sq.new_zeros(b, k).scatter_add_(1, labels, w)
     return torch.where(n > 0, total / n.clamp_min(1.0), torch.full_like(total, float("inf")))
 
 
@@ -180,6 +247,34 @@ def ward_ranks(counts: Tensor, centres: Tensor) -> Tensor:
         n[rows, keep] = nk + ng
         alive[rows, gone] = False
     return rank
+
+
+def lane_distance(samples: Tensor, poses: Tensor, pose_mask: Tensor, chunk_elems: int = 1 << 19) -> Tensor:
+    """``(B, S)`` the largest distance (m) from a point of each sample to its nearest lane pose.
+
+    :param samples: ``(B, S, F, 2)`` trajectories; :param poses: ``(B, N, L, 2)`` lane poses in the same
+        frame, ``pose_mask`` ``(B, N, L)`` the real ones. A row without poses gives +inf.
+
+    Poses are points 1 m apart (``SceneConfig.pose_spacing``), so a point on a centerline between two poses
+    is up to half a spacing from both: the distance overstates the one to the centerline by at most
+    ``sqrt(d² + 0.25) − d`` m. Squared distances are ``|x|² + |p|² − 2 x·p`` (one ``baddbmm`` per chunk
+    of at most ``chunk_elems`` point–pose pairs, small enough to stay in cache; float32 rounding is
+    ~1e-4 m at 2 m), padded poses have ``|p|² = +inf``.
+    """
+    b, s, f, _ = samples.shape
+    flat_mask = pose_mask.reshape(b, -1)
+    m = max(1, int(flat_mask.sum(-1).max()))
+    order = flat_mask.to(torch.int8).argsort(dim=-1, descending=True, stable=True)[:, :m]  # real poses first
+    p = poses.reshape(b, -1, 2).gather(1, order[..., None].expand(b, m, 2)).to(samples.dtype)
+    p_sq = p.square().sum(-1).masked_fill(~flat_mask.gather(1, order), float("inf")).unsqueeze(1)  # (B, 1, M)
+    p_t = p.transpose(1, 2)
+    pts = samples.detach().reshape(b, s * f, 2)
+    step = max(1, chunk_elems // (b * m))
+    best = []
+    for lo in range(0, s * f, step):
+        x = pts[:, lo : lo + step]
+        best.append(torch.baddbmm(p_sq, x, p_t, alpha=-2.0).amin(-1) + x.square().sum(-1))
+    return torch.cat(best, 1).clamp_min(0.0).sqrt().view(b, s, f).amax(-1)
 
 
 def latent_samples(

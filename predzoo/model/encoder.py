@@ -163,6 +163,8 @@ class Encoder(nn.Module):
             start_node_mask=batch.start_node_mask & node_mask,
             target_hist=batch.target_hist,
             target_hist_mask=batch.target_hist_mask,
+            node_poses=batch.node_feats[..., :2],
+            node_pose_mask=batch.node_pose_mask & node_mask.unsqueeze(-1),
         )
 
     def _message_passing(self, nodes: Tensor, node_mask: Tensor, edge_index: Tensor) -> Tensor:

@@ -5,6 +5,11 @@ program clusters ``(B, S, D)`` points: k-means++ seeding drawn from a ``torch.Ge
 number of Lloyd iterations, stopping early only at a fixed point (when no assignment changes, so the
 result is exactly that of running them all).
 An emptied cluster is re-seeded at the point farthest from its centre, as scikit-learn does.
+
+Optional per-point ``weights`` (B, S) ≥ 0 make it weighted K-means (scikit-learn's ``sample_weight``):
+seeding draws ∝ w·D², centres are weighted means, counts are summed weights. A point of weight 0 is
+ignored (it is still given the label of its nearest centre, but moves and counts for nothing); this is
+how a decoder drops samples without changing the batch's shape (``SamplingConfig.lane_filter_dist``).
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ class KMeansResult:
     labels: Tensor
     #: (B, K, D) cluster means (a cluster left empty keeps its last centre).
     centres: Tensor
-    #: (B, K) int64 points per cluster.
+    #: (B, K) int64 points per cluster (with weights: the summed weight of its points, float).
     counts: Tensor
     #: (B,) sum of squared distances of the points to their centres.
     inertia: Tensor
@@ -38,22 +43,32 @@ def _assign(x: Tensor, x_sq: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
     return labels, (best + x_sq).clamp_min(0.0)
 
 
-def _means(x: Tensor, labels: Tensor, k: int, fallback: Tensor) -> tuple[Tensor, Tensor]:
-    """Per-cluster means (differentiable in ``x``) and counts; empty clusters take ``fallback``."""
+def _means(
+    x: Tensor, labels: Tensor, k: int, fallback: Tensor, weights: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
+    """Per-cluster (weighted) means (differentiable in ``x``) and counts; empty clusters take ``fallback``."""
     b, s, _ = x.shape
     member = x.new_zeros(b, k, s).scatter_(1, labels.unsqueeze(1), 1.0)  # (B, K, S) one-hot
+    if weights is not None:
+        member = member * weights.to(x.dtype).unsqueeze(1)
     counts = member.sum(-1)
     means = torch.bmm(member, x) / counts.clamp_min(1.0).unsqueeze(-1)
     return torch.where(counts.unsqueeze(-1) > 0, means, fallback), counts
 
 
-def kmeans_plusplus(x: Tensor, k: int, generator: torch.Generator | None = None) -> Tensor:
+def kmeans_plusplus(
+    x: Tensor, k: int, generator: torch.Generator | None = None, weights: Tensor | None = None
+) -> Tensor:
     """Greedy k-means++ seeding (Arthur & Vassilvitskii, 2007; scikit-learn's variant): ``(B, K, D)``.
 
     Each new centre is the best of ``2 + ln K`` candidates drawn with probability ∝ D(x)², the one that
-    lowers the potential most, which avoids most of plain k-means++'s bad seeds.
+    lowers the potential most, which avoids most of plain k-means++'s bad seeds. With ``weights`` (B, S)
+    the first centre is drawn ∝ w and the candidates ∝ w·D², and the potential is Σ w·D², so a point of
+    weight 0 is never a centre (unless a row has no weight at all: then it is plain k-means++).
     """
     b, s, _ = x.shape
+    w = torch.ones(b, s, dtype=x.dtype, device=x.device) if weights is None else weights.to(x.dtype)
+    w = torch.where(w.sum(-1, keepdim=True) > 0, w, torch.ones_like(w))
     trials = 2 + int(math.log(k))
     rows = torch.arange(b, device=x.device)
     x_sq = (x * x).sum(-1)
@@ -62,16 +77,17 @@ def kmeans_plusplus(x: Tensor, k: int, generator: torch.Generator | None = None)
         cross = torch.bmm(c, x.transpose(1, 2))
         return (x_sq.unsqueeze(1) - 2.0 * cross + (c * c).sum(-1, keepdim=True)).clamp_min(0.0)
 
-    first = sample_categorical(torch.ones(b, s, device=x.device), generator=generator)
+    first = sample_categorical(w, generator=generator)
     centres = [x[rows, first]]
     best = sq_dist(centres[0][:, None]).squeeze(1)  # (B, S)
     for _ in range(1, k):
-        # all-duplicate data leaves no mass: fall back to a uniform draw
-        weights = torch.where(best.sum(-1, keepdim=True) > 0, best, torch.ones_like(best))
-        cand = sample_categorical(weights, trials, generator)  # (B, L)
+        # all-duplicate data leaves no mass: fall back to a draw ∝ w
+        mass = best * w
+        mass = torch.where(mass.sum(-1, keepdim=True) > 0, mass, w)
+        cand = sample_categorical(mass, trials, generator)  # (B, L)
         cand_x = x[rows[:, None], cand]  # (B, L, D)
         new_best = torch.minimum(best.unsqueeze(1), sq_dist(cand_x))  # (B, L, S)
-        pick = new_best.sum(-1).argmin(-1)  # (B,)
+        pick = (new_best * w.unsqueeze(1)).sum(-1).argmin(-1)  # (B,)
         centres.append(cand_x[rows, pick])
         best = new_best[rows, pick]
     return torch.stack(centres, 1)
@@ -79,7 +95,11 @@ def kmeans_plusplus(x: Tensor, k: int, generator: torch.Generator | None = None)
 
 @torch.no_grad()
 def batched_kmeans(
-    x: Tensor, k: int, iters: int = 20, generator: torch.Generator | None = None
+    x: Tensor,
+    k: int,
+    iters: int = 20,
+    generator: torch.Generator | None = None,
+    weights: Tensor | None = None,
 ) -> KMeansResult:
     """Cluster each batch element's points into ``k`` groups.
 
@@ -87,12 +107,15 @@ def batched_kmeans(
     :param k: number of clusters; must not exceed ``S``.
     :param iters: at most this many Lloyd iterations after k-means++ seeding.
     :param generator: source of the seeding draws, for reproducible clusters.
+    :param weights: ``(B, S)`` non-negative point weights (``None``: all 1); see the module docstring.
+        A row needs at least ``k`` points of positive weight for ``k`` non-empty clusters.
     """
     x = x.detach()
+    w = None if weights is None else weights.detach().to(x.dtype)
     b, s, d = x.shape
     if k > s:
         raise ValueError(f"batched_kmeans: k={k} clusters need at least as many points, got {s}")
-    centres = kmeans_plusplus(x, k, generator)
+    centres = kmeans_plusplus(x, k, generator, w)
     rows = torch.arange(b, device=x.device)
     x_sq = (x * x).sum(-1)
     previous = None
@@ -100,20 +123,26 @@ def batched_kmeans(
         labels, dist = _assign(x, x_sq, centres)
         if previous is not None and torch.equal(labels, previous):
             break  # a fixed point: further iterations would change nothing
-        centres, counts = _means(x, labels, k, centres)
+        centres, counts = _means(x, labels, k, centres, w)
         empty = counts == 0
         previous = labels
         if bool(empty.any()):  # rare: re-seed each empty cluster at one of the points farthest from theirs
-            far = dist.topk(k, dim=-1).indices  # (B, K)
+            far = (dist if w is None else dist.masked_fill(w <= 0, -1.0)).topk(k, dim=-1).indices  # (B, K)
             rank = (empty.long().cumsum(-1) - 1).clamp_min(0)
             centres = torch.where(empty.unsqueeze(-1), x[rows[:, None], far.gather(-1, rank)], centres)
             previous = None
     labels, dist = _assign(x, x_sq, centres)
-    centres, counts = _means(x, labels, k, centres)
-    inertia = ((x - centres.gather(1, labels[..., None].expand(b, s, d))) ** 2).sum((1, 2))
-    return KMeansResult(labels=labels, centres=centres, counts=counts.long(), inertia=inertia)
+    centres, counts = _means(x, labels, k, centres, w)
+    sq = (x - centres.gather(1, labels[..., None].expand(b, s, d))) ** 2
+    inertia = sq.sum((1, 2)) if w is None else (sq.sum(-1) * w).sum(-1)
+    return KMeansResult(
+        labels=labels, centres=centres, counts=counts.long() if w is None else counts, inertia=inertia
+    )
 
 
-def cluster_means(samples: Tensor, labels: Tensor, k: int, fallback: Tensor) -> tuple[Tensor, Tensor]:
-    """Differentiable means of ``samples`` (B, S, D) per cluster; empty clusters take ``fallback``."""
-    return _means(samples, labels, k, fallback.to(samples.dtype))
+def cluster_means(
+    samples: Tensor, labels: Tensor, k: int, fallback: Tensor, weights: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
+    """Differentiable (weighted) means of ``samples`` (B, S, D) per cluster; empty clusters take
+    ``fallback``."""
+    return _means(samples, labels, k, fallback.to(samples.dtype), weights)

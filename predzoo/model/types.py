@@ -41,6 +41,10 @@ class EncoderOutput:
     target_hist: Tensor | None = None
     #: (B, T) bool
     target_hist_mask: Tensor | None = None
+    #: (B, N, L, 2) the (x, y) of every node's poses (the lane centerlines, agent frame), and (B, N, L)
+    #: bool the real ones: for decoders that check samples against the lanes (``lane_filter_dist``).
+    node_poses: Tensor | None = None
+    node_pose_mask: Tensor | None = None
 
     @property
     def batch_size(self) -> int:
