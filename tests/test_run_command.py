@@ -58,7 +58,7 @@ def test_a_finished_run_is_not_overwritten_and_resume_reuses_it(finished, capsys
         (["--decoder", "pgpp"], "did you mean 'pgp'?"),
         (
             ["--budget", "quik"],
-            "unknown budget 'quik' (known: full, paper, quick, tiny); did you mean 'quick'?",
+            "unknown budget 'quik' (known: full, paper, quick, standard, tiny); did you mean 'quick'?",
         ),
         (["--preset", "ful"], "unknown SUMO-town preset 'ful'"),
         (["--device", "cuda:7"], "device 'cuda:7'"),
