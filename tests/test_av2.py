@@ -600,3 +600,25 @@ def test_tiny_leaderboard_on_the_av2_fixture_scores_by_av2(leaderboard_args, roo
         assert name in metrics["metrics"]
     assert json.loads((out / "runs.json").read_text())["plan"]["data"]["dataset"] == "av2"
     assert "av2 `" in (out / "leaderboard.md").read_text()
+
+
+@pytest.mark.parametrize("decoder", ["pgp", "traversal_only", "lv_only", "goals_lv", "mtp"])
+@pytest.mark.parametrize("encoder", ["suc_prox_attn", "gcn2", "gat2"])
+def test_every_decoder_and_graph_layer_trains_and_predicts_60_points(caches, encoder, decoder):
+    """The zoo on AV2 unchanged: each decoder with no, GCN and GAT graph layers takes its output length
+    from the cache (60 points at 10 Hz), and its losses are finite in both stages."""
+    from predzoo.checkpoints import build_model
+    from predzoo.training.config import RunConfig
+
+    batch = val_batch(caches)
+    run = RunConfig(encoder=encoder, decoder=decoder, train_samples=12, eval_samples=12, future_steps=60)
+    model = build_model(run)
+    for stage in ("pretrain", "finetune"):
+        model.set_stage(stage).train()
+        pred = model(batch, generator=torch.Generator().manual_seed(0))
+        losses = model.loss(batch, pred)
+        assert torch.isfinite(losses["total"])
+        losses["total"].backward()
+    out = model.predict(batch, generator=torch.Generator().manual_seed(0))
+    assert out.traj.shape[0] == batch.size and out.traj.shape[-2:] == (60, 2)
+    assert torch.isfinite(out.traj).all() and torch.allclose(out.probs.sum(-1), torch.ones(batch.size))
