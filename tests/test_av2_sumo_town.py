@@ -147,3 +147,33 @@ def test_synth_names_an_unknown_format_in_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "av3" in err and "av2" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "x").exists()
+
+
+def test_only_lanes_near_the_target_become_nodes_and_the_sample_is_the_same(root, monkeypatch):
+    import dataclasses
+
+    import predzoo_plugins.datasets.av2.adapter as av2_adapter
+
+    adapter = AV2Adapter(root)
+    tokens = adapter.split_tokens("val")[:6]
+    near = [adapter.build(t)[0] for t in tokens]
+    real = av2_adapter.lane_graph_of
+    monkeypatch.setattr(av2_adapter, "lane_graph_of", lambda m, n, c, centre=None: real(m, n, c, None))
+    everything = [adapter.build(t)[0] for t in tokens]
+    for a, b in zip(near, everything, strict=True):
+        for f in dataclasses.fields(a):
+            x, y = getattr(a, f.name), getattr(b, f.name)
+            assert np.array_equal(x, y) if isinstance(x, np.ndarray) else x == y, f.name
+
+
+def test_lanes_near_keeps_a_long_lane_through_the_circle_and_drops_one_beyond():
+    from types import SimpleNamespace
+
+    from predzoo_plugins.datasets.av2.adapter import lanes_near
+
+    def lane(x0, x1, y):
+        edge = SimpleNamespace(xyz=np.array([[x0, y, 0.0], [x1, y, 0.0]]))
+        return SimpleNamespace(left_lane_boundary=edge, right_lane_boundary=edge)
+
+    segments = {1: lane(-500.0, 500.0, 10.0), 2: lane(-500.0, 500.0, 120.0), 3: lane(200.0, 300.0, 0.0)}
+    assert lanes_near(segments, np.array([0.0, 0.0]), 100.0) == [1]

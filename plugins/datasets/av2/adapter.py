@@ -85,15 +85,51 @@ def load_static_map(folder: Path) -> Any:
         raise SkipSample("bad_map", f"{path}: {type(exc).__name__}: {exc}") from None
 
 
-def lane_graph_of(static_map: Any, map_name: str, config: SceneConfig) -> tuple[MapLaneGraph, list[str]]:
-    """The lane graph of an AV2 map, and the ``lane -> successor`` pairs whose successor it lacks."""
+def lanes_near(segments: dict[int, Any], centre: np.ndarray, radius: float) -> list[int]:
+    """Ids of the lane segments whose boundaries' bounding box comes within ``radius`` of ``centre``.
+
+    A centerline lies inside its boundaries' bounding box, so a lane left out has no pose within
+    ``radius``: with the extent's circumscribed radius, the cropped graph is the same as from all lanes.
+    """
+    ids = sorted(segments)
+    if not ids:
+        return []
+    boxes = np.array(
+        [
+            np.r_[
+                np.minimum(
+                    segments[i].left_lane_boundary.xyz[:, :2].min(0),
+                    segments[i].right_lane_boundary.xyz[:, :2].min(0),
+                ),
+                np.maximum(
+                    segments[i].left_lane_boundary.xyz[:, :2].max(0),
+                    segments[i].right_lane_boundary.xyz[:, :2].max(0),
+                ),
+            ]
+            for i in ids
+        ]
+    )
+    gap = np.maximum(np.maximum(boxes[:, :2] - centre, centre - boxes[:, 2:]), 0.0)
+    return [i for i, d in zip(ids, np.linalg.norm(gap, axis=1), strict=True) if d <= radius]
+
+
+def lane_graph_of(
+    static_map: Any, map_name: str, config: SceneConfig, centre: np.ndarray | None = None
+) -> tuple[MapLaneGraph, list[str]]:
+    """The lane graph of an AV2 map, and the ``lane -> successor`` pairs whose successor the map lacks.
+
+    With ``centre`` (the target's position), only lanes that can reach into its extent are turned into
+    nodes (:func:`lanes_near`): the same sample, without resampling a whole city block of lanes.
+    """
     import shapely
 
     segments = static_map.vector_lane_segments
     ids = sorted(segments)
+    missing = [f"{i} -> {s}" for i in ids for s in segments[i].successors if s not in segments]
+    if centre is not None:
+        ids = lanes_near(segments, np.asarray(centre, np.float64), config.extent_radius)
     lanes = {str(i): centerline_poses(static_map.get_lane_segment_centerline(i)) for i in ids}
     successors = {str(i): [str(s) for s in segments[i].successors] for i in ids}
-    missing = [f"{i} -> {s}" for i in ids for s in segments[i].successors if s not in segments]
     crosswalks = [
         shapely.Polygon(pc.polygon[:, :2]) for pc in static_map.get_scenario_ped_crossings()
     ]  # AV2 maps have no stop lines
@@ -272,7 +308,7 @@ class AV2Adapter(DatasetAdapter):
         others = others[inside_extent(frame.to_local(xy[grid[others, present]]), cfg.extent)]
         hist_rows = grid[np.concatenate([[0], others])][:, self.hist_steps]
         feats, valid, notes = history_features(hist_rows, frame, xy, (speed, accel, yaw_rate), category, gap)
-        graph, missing = lane_graph_of(static_map, sid, cfg)
+        graph, missing = lane_graph_of(static_map, sid, cfg, centre=xy[now])
         if missing:
             notes["missing_successor"] += len(missing)
         sample = assemble_sample(
