@@ -44,8 +44,10 @@ def load_checkpoint(path: str | Path, run: RunConfig | None = None) -> dict[str,
     if not isinstance(ckpt, dict) or "model" not in ckpt or "run" not in ckpt:
         raise PredzooError(f"{path} is not a predzoo checkpoint")
     if run is not None and ckpt["run"] != run.to_dict():
+        # through from_dict, so a field added since the checkpoint was written counts at its default
         theirs = RunConfig.from_dict(ckpt["run"])
-        diff = [k for k, v in run.to_dict().items() if ckpt["run"].get(k) != v and k != "num_workers"]
+        stored = theirs.to_dict()
+        diff = [k for k, v in run.to_dict().items() if stored.get(k) != v and k != "num_workers"]
         if diff:
             raise PredzooError(
                 f"checkpoint {path} belongs to another run ({theirs.encoder}+{theirs.decoder}); differing: {', '.join(diff)}"

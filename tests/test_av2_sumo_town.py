@@ -114,8 +114,11 @@ def test_a_complete_dataroot_is_reused(root):
 
 def test_run_without_a_dataroot_finds_sumo_town_as_av2(home, monkeypatch):
     monkeypatch.setenv("PREDZOO_HOME", str(home))
+    stamp = home / "sumo-town-tiny-seed0-av2" / STAMP
+    before = stamp.stat().st_mtime_ns
     source = pipeline.sumo_town("tiny", 0, dataset="av2")
     assert source.dataset == "av2" and source.dataroot == home / "sumo-town-tiny-seed0-av2"
+    assert stamp.stat().st_mtime_ns == before  # reused, not simulated again
 
 
 def test_crop_keeps_lanes_near_the_centre_and_their_outside_successors():
@@ -177,3 +180,26 @@ def test_lanes_near_keeps_a_long_lane_through_the_circle_and_drops_one_beyond():
 
     segments = {1: lane(-500.0, 500.0, 10.0), 2: lane(-500.0, 500.0, 120.0), 3: lane(200.0, 300.0, 0.0)}
     assert lanes_near(segments, np.array([0.0, 0.0]), 100.0) == [1]
+
+
+def test_build_dataroot_rebuilds_an_incomplete_one_and_never_replaces_another_format(tmp_path):
+    from predzoo.data.sumo_town import build_dataroot
+
+    out = tmp_path / "town"
+    out.mkdir()
+    (out / STAMP).write_text(json.dumps({"preset": "tiny", "seed": 0, "format": "av2"}))  # no split folders
+    calls = []
+
+    def fill(partial):
+        calls.append(partial)
+        (partial / "val").mkdir()
+        return {}
+
+    complete = lambda root: (root / "val").is_dir()  # noqa: E731
+    assert build_dataroot(out, {"preset": "tiny", "seed": 0, "format": "av2"}, fill, complete) == out
+    assert len(calls) == 1 and (out / "val").is_dir()
+    build_dataroot(out, {"preset": "tiny", "seed": 0, "format": "av2"}, fill, complete)
+    assert len(calls) == 1  # complete now: reused
+    with pytest.raises(FileExistsError, match="in av2 format, not nuscenes"):
+        build_dataroot(out, {"preset": "tiny", "seed": 0, "format": "nuscenes"}, fill)
+    assert (out / "val").is_dir() and len(calls) == 1

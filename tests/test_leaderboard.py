@@ -642,3 +642,19 @@ def test_the_standard_budget_trains_three_seeds_with_a_step_decay(
         build_plan(data, budget="standard", registry=ROOT / "registry.toml", extra_rows=[]).runs[0].config
     )
     assert config["lr_step_epochs"] == 10 and config["lr_gamma"] == 0.5 and config["finetune_epochs"] == 30
+
+
+def test_a_run_finished_before_a_field_existed_counts_as_finished(tmp_path):
+    from predzoo.leaderboard.plan import Run
+    from predzoo.leaderboard.runner import finished
+    from predzoo.training.config import RunConfig
+
+    config = RunConfig(decoder="mtp").to_dict()
+    run = Run("gat2", "mtp", 0, "k", config=config)
+    old = {k: v for k, v in config.items() if k != "patience"}  # metrics.json of before early stopping
+    (tmp_path / "metrics.json").write_text(json.dumps({"run": old, "metrics": {"minADE_10": 1.0}}))
+    assert finished(run, tmp_path)["metrics"] == {"minADE_10": 1.0}
+    other = Run("gat2", "mtp", 0, "k", config={**config, "patience": 4})
+    assert finished(other, tmp_path) is None
+    (tmp_path / "metrics.json").write_text(json.dumps({"run": {**old, "bogus": 1}, "metrics": {}}))
+    assert finished(run, tmp_path) is None

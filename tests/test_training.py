@@ -130,12 +130,19 @@ def test_patience_is_counted_in_fine_tuning_epochs_since_the_best():
     assert not run.patience_exhausted(6, 4) and run.patience_exhausted(7, 4)
     assert not RunConfig(patience=0).patience_exhausted(100, 0)
     # runs without early stopping keep the digests they had before the option existed
-    import hashlib
-    import json
+    # digests computed by main@ec458be, before the field existed
+    assert RunConfig().digest() == "9cbd5a86f572d5cd" != RunConfig(patience=2).digest()
+    assert RunConfig(decoder="mtp", seed=2).digest() == "c6e3451afea3fa28"
 
-    before = {k: v for k, v in RunConfig().to_dict().items() if k not in ("num_workers", "patience")}
-    old = hashlib.sha256(json.dumps(before, sort_keys=True).encode()).hexdigest()[:16]
-    assert RunConfig().digest() == old != RunConfig(patience=2).digest()
+
+def test_a_checkpoint_written_before_a_field_existed_still_resumes(caches, uninterrupted, tmp_path):
+    _, out = uninterrupted
+    ckpt = torch.load(out / LAST, weights_only=False)
+    ckpt["run"].pop("patience")  # as written before early stopping existed
+    torch.save(ckpt, tmp_path / LAST)
+    assert load_checkpoint(tmp_path / LAST, TINY)["epoch"] == ckpt["epoch"]
+    with pytest.raises(PredzooError, match="differing: patience"):
+        load_checkpoint(tmp_path / LAST, RunConfig(**{**TINY.to_dict(), "patience": 3}))
 
 
 def test_early_stopping_ends_the_run_and_a_resume_stays_stopped(caches, tmp_path, monkeypatch):

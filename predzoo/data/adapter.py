@@ -78,7 +78,9 @@ class DatasetAdapter(Configurable):
         A dataset without a writer says so in one line."""
         from predzoo.errors import PredzooError
 
-        raise PredzooError(f"dataset {cls.name!r} cannot write SUMO-town; pass --dataroot")
+        raise PredzooError(
+            f"dataset {cls.name!r} cannot write SUMO-town in its format; give its data with --dataroot"
+        )
 
     def split_tokens(self, split: str) -> list[str]:
         """The targets of ``split`` in a stable order; an unknown or empty split raises ``DatarootError``."""

@@ -28,6 +28,7 @@ from predzoo import __version__
 from predzoo.errors import PredzooError
 from predzoo.leaderboard.plan import DataSpec, Plan, Run
 from predzoo.leaderboard.worker import LOG, METRICS, SPEC, STATUS, read_json, update_status, write_json
+from predzoo.training.config import RunConfig
 
 RUNS_JSON = "runs.json"
 LAUNCHER_ENV = "PREDZOO_LEADERBOARD_LAUNCHER"
@@ -90,11 +91,19 @@ class RunRecord:
 
 
 def finished(run: Run, run_dir: Path) -> dict[str, Any] | None:
-    """The ``metrics.json`` of a finished run of this exact config, else ``None``."""
+    """The ``metrics.json`` of a finished run of this exact config, else ``None``.
+
+    Both configs go through :meth:`RunConfig.from_dict`, so a run finished before a field was added
+    (stored without it) matches a plan that has the field at its default.
+    """
     data = read_json(run_dir / METRICS)
-    if data is None or data.get("run") != run.config or "metrics" not in data:
+    if data is None or "metrics" not in data or not isinstance(data.get("run"), dict):
         return None
-    return data
+    try:
+        same = RunConfig.from_dict(data["run"]).to_dict() == RunConfig.from_dict(run.config).to_dict()
+    except (TypeError, ValueError, PredzooError):
+        return None
+    return data if same else None
 
 
 def _load_done(rec: RunRecord, run_dir: Path, data: dict[str, Any]) -> None:

@@ -1,7 +1,7 @@
 """Named training budgets: how long a run trains, chosen to fit the machine and the data.
 
 ``quick`` fits the README's first run on 2 CPU cores (SUMO-town quick, a few minutes of training);
-``standard`` is the leaderboard's, chosen from learning curves (its validation minADE_10 flattens);
+``standard`` is the budget of the committed leaderboard tables (``--budget standard``), chosen from learning curves (its validation minADE_10 flattens);
 ``full`` is for SUMO-town full on a workstation; ``paper`` is exactly the paper's schedule, for real
 nuScenes on a GPU (appendix A.5-A.6: Adam at 1e-4, batch 32, 100 pre-training + 100 fine-tuning epochs,
 200 trajectory samples in training; 1000 at evaluation, as the reference).
@@ -34,7 +34,7 @@ BUDGETS: dict[str, dict[str, Any]] = {
         "lr": 1e-3,
     },
     "standard": {
-        # the leaderboard's: learning curves on SUMO-town quick flatten with a step decay, not without
+        # the committed tables': learning curves on SUMO-town quick flatten with a step decay, not without
         # (benchmarks/RESULTS.md, "Learning curves: the standard budget"); 3 seeds by default
         "pretrain_epochs": 10,
         "finetune_epochs": 30,

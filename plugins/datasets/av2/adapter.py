@@ -1,6 +1,7 @@
 """Argoverse 2 motion-forecasting scenarios as :class:`SceneSample` records, read through ``av2``.
 
-A dataroot holds one folder per split (``train``, ``val``), one folder per scenario in it, and in that
+A dataroot holds one folder per split (``train``, ``val``, and optionally ``train_val``, which SUMO-town
+as AV2 writes), one folder per scenario in it, and in that
 ``scenario_<id>.parquet`` (read with ``load_argoverse_scenario_parquet``) beside
 ``log_map_archive_<id>.json`` (``ArgoverseStaticMap.from_json``). Each scenario gives one sample, its
 focal track (the single-agent benchmark), at the last observed step (4.9 s, step 49 of 0…109).

@@ -33,6 +33,7 @@ from predzoo.data.nuscenes_writer import MapLayers, make_token
 from predzoo.data.sumo_town import PRESETS, TownMap, build_dataroot, check_preset, simulate_town
 from predzoo.data.sumo_town.convert import agent_paths, window_rows
 from predzoo.data.sumo_town.presets import SPLITS
+from predzoo.data.sumo_town.synth import GENERATOR_VERSION
 
 #: AV2's step, and a scenario's length in steps (11 s; the first 50 observed)
 STEP_S, WINDOW_STEPS, OBSERVED_STEPS = 0.1, 110, 50
@@ -250,7 +251,14 @@ def synthesize_av2(
     require_av2()
     check_preset(preset)
     report = progress or (lambda stage, fraction: None)
-    stamp = {"preset": preset, "seed": seed, "format": "av2", "writer_version": WRITER_VERSION}
+    # the simulation's version too: a change to networks, demand or SUMO options rebuilds this format
+    stamp = {
+        "preset": preset,
+        "seed": seed,
+        "format": "av2",
+        "generator_version": GENERATOR_VERSION,
+        "writer_version": WRITER_VERSION,
+    }
 
     def fill(partial: Path) -> dict:
         for split in SPLITS:
@@ -274,6 +282,6 @@ def synthesize_av2(
             "focals_per_window": FOCALS_PER_WINDOW,
         }
 
-    root = build_dataroot(out, stamp, fill)
+    root = build_dataroot(out, stamp, fill, lambda r: all((r / split).is_dir() for split in SPLITS))
     report("done", 1.0)
     return root

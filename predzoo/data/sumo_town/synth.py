@@ -166,22 +166,34 @@ def _remove(path: Path) -> None:
         path.unlink()
 
 
-def build_dataroot(out: str | Path, stamp: dict, fill: Callable[[Path], dict]) -> Path:
-    """Build a dataroot at ``out`` atomically: reuse it if its stamp has every item of ``stamp``.
+def build_dataroot(
+    out: str | Path,
+    stamp: dict,
+    fill: Callable[[Path], dict],
+    complete: Callable[[Path], bool] = lambda root: True,
+) -> Path:
+    """Build a dataroot at ``out`` atomically: reuse it if its stamp has every item of ``stamp`` and
+    ``complete(out)`` holds (the format's own folders are there).
 
     ``fill(partial)`` writes everything into a hidden sibling folder and returns extra stamp items; the
     stamp is written last and the folder renamed into place, so a folder without a stamp was never
     completed, and an older dataroot (another preset or seed) is replaced only once the new one is whole.
-    A non-empty folder without a stamp is never overwritten.
+    Never overwritten: a non-empty folder without a stamp, and a dataroot of another format.
     """
     out = Path(out)
-    if stamp_matches(out, stamp):
+    if stamp_matches(out, stamp) and complete(out):
         return out
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"{out} exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and read_stamp(out) is None:
+    existing = read_stamp(out) if out.is_dir() else None
+    if out.is_dir() and any(out.iterdir()) and existing is None:
         raise FileExistsError(
             f"{out} is not empty and is not a SUMO-town dataroot (no {STAMP}); refusing to overwrite it"
+        )
+    if existing is not None and existing.get("format", "nuscenes") != stamp.get("format", "nuscenes"):
+        raise FileExistsError(
+            f"{out} holds SUMO-town in {existing.get('format', 'nuscenes')} format, not "
+            f"{stamp.get('format', 'nuscenes')}; refusing to replace it (pick another --out)"
         )
     out.parent.mkdir(parents=True, exist_ok=True)
     partial = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
@@ -254,7 +266,11 @@ def synthesize(
     check_preset(preset)
     report = progress or (lambda stage, fraction: None)
     stamp = {"preset": preset, "seed": seed, "generator_version": GENERATOR_VERSION, "format": "nuscenes"}
-    if stamp_matches(Path(out), stamp) and (Path(out) / VERSION).is_dir():
+
+    def complete(root: Path) -> bool:
+        return (root / VERSION).is_dir()
+
+    if stamp_matches(Path(out), stamp) and complete(Path(out)):
         report("cached", 1.0)
         return Path(out)
     spec = PRESETS[preset]
@@ -284,7 +300,7 @@ def synthesize(
             "counts": _counts(scenes, targets),
         }
 
-    build_dataroot(out, stamp, fill)
+    build_dataroot(out, stamp, fill, complete)
     report("done", 1.0)
     _LAST_RUN.update(
         seconds=time.perf_counter() - started,
