@@ -88,9 +88,9 @@ def decoder_options(pairs: list[str]) -> dict[str, object]:
 
 
 def _scored(args: argparse.Namespace) -> tuple[Any, Iterator[Any]]:
+    from predzoo.checkpoints import load_model
     from predzoo.data.dataset import CacheDataset, make_loader
     from predzoo.evaluation.evaluate import predictions
-    from predzoo.evaluation.report import load_model
 
     model, ckpt = load_model(args.run, decoder_options=decoder_options(args.decoder_option))
     dataset = CacheDataset(args.cache)
@@ -134,11 +134,9 @@ def evaluate_command(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(metrics, indent=1))
     else:
-        columns = None
-        if name != NUSCENES:
-            from predzoo.registry import get_dataset_cls
+        from predzoo.commands.run import dataset_table_metrics
 
-            columns = get_dataset_cls(name).table_metrics
+        columns = dataset_table_metrics(name)
         console.print(format_table({str(args.run): metrics}, columns), soft_wrap=True, highlight=False)
     return 0
 
@@ -184,7 +182,7 @@ def show_command(args: argparse.Namespace) -> int:
         raise PredzooError(f"sample index {bad[0]} out of range: the cache holds {len(dataset)} samples")
     model = None
     if args.run is not None:
-        from predzoo.evaluation.report import load_model
+        from predzoo.checkpoints import load_model
 
         model, _ = load_model(args.run, decoder_options=decoder_options(args.decoder_option))
     args.out.mkdir(parents=True, exist_ok=True)

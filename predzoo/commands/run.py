@@ -213,8 +213,6 @@ def run_command(args: argparse.Namespace) -> int:
             source = pipeline.sumo_town(args.preset, 0, synth_progress(bar, task), dataset=args.dataset)
         else:
             names = args.splits.split(",")
-            if len(names) != 3:
-                raise PredzooError(f"--splits needs three comma-separated split names, got {args.splits!r}")
             source = pipeline.DataSource(args.dataroot, args.version, *names, dataset=args.dataset)
         caches = {}
         for split in (source.train, source.select, source.test):
@@ -260,11 +258,7 @@ def run_command(args: argparse.Namespace) -> int:
     rows = {f"{args.encoder} + {args.decoder}": results}
     if baseline is not None:
         rows["constant velocity"] = [baseline]
-    columns = TABLE_METRICS
-    if args.dataset != "nuscenes":
-        from predzoo.registry import get_dataset_cls
-
-        columns = get_dataset_cls(args.dataset).table_metrics or TABLE_METRICS
+    columns = dataset_table_metrics(args.dataset) or TABLE_METRICS
     table = format_table(rows, columns)
     console.print(table_to_rich(rows, columns, title=f"{source.test} split of {source.dataroot}"))
     summary_dir = run_dirs[0] if len(run_dirs) == 1 else args.out
@@ -273,6 +267,15 @@ def run_command(args: argparse.Namespace) -> int:
         (args.out / f"{args.encoder}-{args.decoder}-seeds.json").write_text(json.dumps(results, indent=1))
     console.print(f"outputs: {', '.join(str(d) for d in run_dirs)}")
     return 0
+
+
+def dataset_table_metrics(dataset: str) -> tuple[str, ...] | None:
+    """The columns a dataset plugin's tables show (its ``table_metrics``); None for nuScenes."""
+    if dataset == "nuscenes":
+        return None
+    from predzoo.registry import get_dataset_cls
+
+    return get_dataset_cls(dataset).table_metrics
 
 
 def table_to_rich(rows: dict[str, list[dict[str, float]]], metrics: tuple[str, ...], title: str) -> Table:

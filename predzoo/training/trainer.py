@@ -248,6 +248,8 @@ def _stop_early(run: RunConfig, last_epoch: int, best_epoch: int, world: int, de
 
     Checked before each epoch, from the checkpoint's own counters, so a resumed run that had stopped
     stays stopped."""
+    if run.patience <= 0:  # the same on every rank: no collective needed
+        return False
     stop = run.patience_exhausted(last_epoch, best_epoch)
     if world > 1:
         flag = torch.tensor([float(stop)], device=device)

@@ -31,7 +31,7 @@ import shapely
 
 from predzoo.data.nuscenes_writer import MapLayers, make_token
 from predzoo.data.sumo_town import PRESETS, TownMap, build_dataroot, check_preset, simulate_town
-from predzoo.data.sumo_town.convert import agent_paths, window_rows
+from predzoo.data.sumo_town.convert import agent_paths, time_base_us, window_rows
 from predzoo.data.sumo_town.presets import SPLITS
 from predzoo.data.sumo_town.synth import GENERATOR_VERSION
 
@@ -154,8 +154,20 @@ class TownMapJson:
         return {"drivable_areas": areas, "lane_segments": lanes, "pedestrian_crossings": crossings}
 
 
-def _scenarios_of_map(town: TownMap, root: Path, preset: str, seed: int) -> Counter:
-    """Write every scenario of one simulated map under ``root/<split>/``; returns counts per split."""
+@dataclass
+class _Window:
+    """The FCD rows of one 11 s window, frames counted from its first step."""
+
+    agent: np.ndarray
+    frame: np.ndarray
+    xy: np.ndarray
+    yaw: np.ndarray
+    speed: np.ndarray
+
+
+def _scenario(sid: str, w: _Window, focal: int, focal_xy: np.ndarray, town: TownMap, k0: int) -> Any:
+    """The scenario of one focal car: its track first, then every agent that comes within
+    :data:`TRACK_RADIUS_M` of it in the window."""
     from av2.datasets.motion_forecasting.data_schema import (
         ArgoverseScenario,
         ObjectState,
@@ -163,18 +175,55 @@ def _scenarios_of_map(town: TownMap, root: Path, preset: str, seed: int) -> Coun
         Track,
         TrackCategory,
     )
+
+    p = town.poses
+    near = np.linalg.norm(w.xy - focal_xy[w.frame], axis=1) <= TRACK_RADIUS_M
+    members = [focal, *(int(m) for m in np.unique(w.agent[near]) if m != focal)]
+    tracks = []
+    for a in members:
+        rows = np.flatnonzero(w.agent == a)
+        states = [
+            ObjectState(
+                observed=bool(w.frame[r] < OBSERVED_STEPS),
+                timestep=int(w.frame[r]),
+                position=(float(w.xy[r, 0]), float(w.xy[r, 1])),
+                heading=float(w.yaw[r]),
+                velocity=(float(w.speed[r] * math.cos(w.yaw[r])), float(w.speed[r] * math.sin(w.yaw[r]))),
+            )
+            for r in rows
+        ]
+        if a == focal:
+            category = TrackCategory.FOCAL_TRACK
+        elif len(rows) == WINDOW_STEPS:
+            category = TrackCategory.SCORED_TRACK
+        else:
+            category = TrackCategory.UNSCORED_TRACK
+        kind = OBJECT_TYPES.get(p.vtypes[a].category, "vehicle")
+        tracks.append(Track(p.ids[a], states, ObjectType(kind), category))
+    return ArgoverseScenario(
+        scenario_id=sid,
+        timestamps_ns=time_base_us(town.index) * 1000
+        + (k0 + np.arange(WINDOW_STEPS, dtype=np.int64)) * 100_000_000,
+        tracks=tracks,
+        focal_track_id=p.ids[focal],
+        city_name=town.spec.map_name,
+        map_id=None,
+        slice_id=None,
+    )
+
+
+def _scenarios_of_map(town: TownMap, root: Path, preset: str, seed: int) -> Counter:
+    """Write every scenario of one simulated map under ``root/<split>/``; returns counts per split."""
     from av2.datasets.motion_forecasting.scenario_serialization import serialize_argoverse_scenario_parquet
 
     p = town.poses
     town_map = TownMapJson.from_layers(town.layers)
-    kind = np.array([OBJECT_TYPES.get(v.category, "vehicle") for v in p.vtypes])
     is_car = np.array([v.category == "vehicle.car" for v in p.vtypes])
     rng = np.random.default_rng([seed, town.index, 10])
     counts: Counter = Counter()
-    time_base_ns = (1_535_000_000 + town.index * 86_400) * 1_000_000_000
     for split, starts in PRESETS[preset].slot_starts().items():
         for t0 in starts:
-            used: set[int] = set()
+            used: set[int] = set()  # a car is focal at most once per time slot
             for offset in WINDOW_OFFSETS_S:
                 k0 = round((t0 + offset) / STEP_S)
                 rows = window_rows(p, k0, WINDOW_STEPS)
@@ -182,52 +231,17 @@ def _scenarios_of_map(town: TownMap, root: Path, preset: str, seed: int) -> Coun
                 step = np.linalg.norm(np.diff(pos, axis=1), axis=2)
                 ok = is_car[agents] & (step.sum(axis=1) >= MIN_TRAVEL_M) & (step.max(axis=1) <= MAX_STEP_M)
                 candidates = [i for i in rng.permutation(np.flatnonzero(ok)) if int(agents[i]) not in used]
-                ag, fr = p.agent[rows], p.frame[rows] - k0
-                xy, yaw, speed = p.xy[rows], p.yaw[rows], p.speed[rows]
+                window = _Window(p.agent[rows], p.frame[rows] - k0, p.xy[rows], p.yaw[rows], p.speed[rows])
                 for i in candidates[:FOCALS_PER_WINDOW]:
                     focal = int(agents[i])
                     used.add(focal)
-                    near = np.linalg.norm(xy - pos[i][fr], axis=1) <= TRACK_RADIUS_M
-                    members = np.unique(ag[near])
-                    tracks = []
-                    for a in [focal, *(int(m) for m in members if m != focal)]:
-                        sel = np.flatnonzero(ag == a)
-                        states = [
-                            ObjectState(
-                                observed=bool(fr[r] < OBSERVED_STEPS),
-                                timestep=int(fr[r]),
-                                position=(float(xy[r, 0]), float(xy[r, 1])),
-                                heading=float(yaw[r]),
-                                velocity=(
-                                    float(speed[r] * math.cos(yaw[r])),
-                                    float(speed[r] * math.sin(yaw[r])),
-                                ),
-                            )
-                            for r in sel
-                        ]
-                        if a == focal:
-                            category = TrackCategory.FOCAL_TRACK
-                        elif len(sel) == WINDOW_STEPS:
-                            category = TrackCategory.SCORED_TRACK
-                        else:
-                            category = TrackCategory.UNSCORED_TRACK
-                        tracks.append(Track(p.ids[a], states, ObjectType(kind[a]), category))
                     sid = make_token("sumo-town-av2", preset, seed, town.spec.map_name, k0, p.ids[focal])
                     folder = root / split / sid
                     folder.mkdir(parents=True)
-                    scenario = ArgoverseScenario(
-                        scenario_id=sid,
-                        timestamps_ns=time_base_ns
-                        + (k0 + np.arange(WINDOW_STEPS, dtype=np.int64)) * 100_000_000,
-                        tracks=tracks,
-                        focal_track_id=p.ids[focal],
-                        city_name=town.spec.map_name,
-                        map_id=None,
-                        slice_id=None,
-                    )
+                    scenario = _scenario(sid, window, focal, pos[i], town, k0)
                     serialize_argoverse_scenario_parquet(folder / f"scenario_{sid}.parquet", scenario)
-                    present = pos[i][OBSERVED_STEPS - 1]
-                    (folder / f"log_map_archive_{sid}.json").write_text(json.dumps(town_map.crop(present)))
+                    crop = town_map.crop(pos[i][OBSERVED_STEPS - 1])
+                    (folder / f"log_map_archive_{sid}.json").write_text(json.dumps(crop))
                     counts[split] += 1
     return counts
 

@@ -50,7 +50,6 @@ class TownMap:
     spec: NetSpec
     layers: MapLayers
     poses: Poses
-    step_s: float
     seconds: dict[str, float] = field(default_factory=dict)
     fcd_rows: int = 0
 
@@ -66,15 +65,17 @@ class MapResult:
 T = TypeVar("T")
 
 
-def stamp_matches(out: Path, expected: dict) -> bool:
-    """Whether ``out`` holds a completed dataroot whose stamp has every item of ``expected``.
+def stamp_format(stamp: dict) -> str:
+    """The format a stamp records; stamps written before the ``format`` key existed are nuScenes'."""
+    return stamp.get("format", "nuscenes")
 
-    Stamps written before the ``format`` key existed are nuScenes-format ones.
-    """
+
+def stamp_matches(out: Path, expected: dict) -> bool:
+    """Whether ``out`` holds a completed dataroot whose stamp has every item of ``expected``."""
     stamp = read_stamp(out)
     if stamp is None:
         return False
-    stamp.setdefault("format", "nuscenes")
+    stamp["format"] = stamp_format(stamp)
     return all(stamp.get(k) == v for k, v in expected.items())
 
 
@@ -116,7 +117,7 @@ def simulate_map(
     if len(fcd.frame) == 0:
         raise SumoError(f"sumo recorded no traffic on {spec.map_name} (FCD {fcd_path} is empty)")
     poses = to_poses(fcd, sumo_net.offset)
-    return TownMap(map_index, spec, sumo_net.layers, poses, step_s, seconds, len(fcd.frame))
+    return TownMap(map_index, spec, sumo_net.layers, poses, seconds, len(fcd.frame))
 
 
 def simulate_town(
@@ -190,10 +191,10 @@ def build_dataroot(
         raise FileExistsError(
             f"{out} is not empty and is not a SUMO-town dataroot (no {STAMP}); refusing to overwrite it"
         )
-    if existing is not None and existing.get("format", "nuscenes") != stamp.get("format", "nuscenes"):
+    if existing is not None and stamp_format(existing) != stamp_format(stamp):
         raise FileExistsError(
-            f"{out} holds SUMO-town in {existing.get('format', 'nuscenes')} format, not "
-            f"{stamp.get('format', 'nuscenes')}; refusing to replace it (pick another --out)"
+            f"{out} holds SUMO-town in {stamp_format(existing)} format, not {stamp_format(stamp)}; "
+            "refusing to replace it (pick another --out)"
         )
     out.parent.mkdir(parents=True, exist_ok=True)
     partial = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
@@ -267,18 +268,12 @@ def synthesize(
     report = progress or (lambda stage, fraction: None)
     stamp = {"preset": preset, "seed": seed, "generator_version": GENERATOR_VERSION, "format": "nuscenes"}
 
-    def complete(root: Path) -> bool:
-        return (root / VERSION).is_dir()
-
-    if stamp_matches(Path(out), stamp) and complete(Path(out)):
-        report("cached", 1.0)
-        return Path(out)
     spec = PRESETS[preset]
     started = time.perf_counter()
-    _LAST_RUN.clear()
-    results: list[MapResult] = []
+    results: list[MapResult] = []  # stays empty when the dataroot is reused
 
     def fill(partial: Path) -> dict:
+        _LAST_RUN.clear()
         results.extend(
             simulate_town(
                 preset,
@@ -300,7 +295,10 @@ def synthesize(
             "counts": _counts(scenes, targets),
         }
 
-    build_dataroot(out, stamp, fill, complete)
+    build_dataroot(out, stamp, fill, lambda root: (root / VERSION).is_dir())
+    if not results:
+        report("cached", 1.0)
+        return Path(out)
     report("done", 1.0)
     _LAST_RUN.update(
         seconds=time.perf_counter() - started,
