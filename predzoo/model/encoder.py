@@ -25,6 +25,7 @@ from torch_geometric.utils import to_undirected
 
 from predzoo.data.batch import PROXIMAL, Batch
 from predzoo.model.base import EncoderDims, GraphLayer
+from predzoo.model.gru import gru_last_state
 from predzoo.model.layers import ConcatLinear, scaled_dot_attention
 from predzoo.model.types import EncoderOutput
 
@@ -74,6 +75,31 @@ class SequenceEncoder(nn.Module):
     def forward(self, x: Tensor, mask: Tensor) -> Tensor:
         lead, (t, f) = x.shape[:-2], x.shape[-2:]
         x, mask = x.reshape(-1, t, f), mask.reshape(-1, t)
+        encode = self.padded if x.is_cuda else self.packed
+        return encode(x, mask).view(*lead, -1)
+
+    def packed(self, x: Tensor, mask: Tensor) -> Tensor:
+        """``(R, hidden)`` encodings of ``x`` (R, T, F), stepping only the valid steps
+        (:func:`~predzoo.model.gru.gru_last_state`; the CPU path)."""
+        lengths = mask.sum(-1)
+        out = x.new_zeros(x.shape[0], self.gru.hidden_size)
+        order = torch.argsort(lengths, descending=True, stable=True)
+        longest = lengths[order]
+        n = int((longest > 0).sum())
+        if n == 0:
+            return out
+        order, longest = order[:n], longest[:n]
+        steps = torch.argsort((~mask[order]).to(torch.uint8), dim=-1, stable=True)  # valid steps first
+        running = torch.arange(int(longest[0]), device=x.device)[:, None] < longest  # (T, n), time-major
+        time, row = running.nonzero(as_tuple=True)  # packed order: by step, then longest first
+        embedded = F.leaky_relu(self.embed(x[order[row], steps[row, time]]))
+        last = gru_last_state(embedded, running.sum(-1).tolist(), self.gru)
+        return out.index_copy(0, order, last)
+
+    def padded(self, x: Tensor, mask: Tensor) -> Tensor:
+        """The same with ``nn.GRU`` over each sequence's valid steps moved to the front (cuDNN on a GPU;
+        the reference the packed scan is tested against)."""
+        f = x.shape[-1]
         lengths = mask.sum(-1)
         rows = (lengths > 0).nonzero().squeeze(-1)
         out = x.new_zeros(x.shape[0], self.gru.hidden_size)
@@ -83,7 +109,7 @@ class SequenceEncoder(nn.Module):
             seq, _ = self.gru(F.leaky_relu(self.embed(packed)))
             last = seq[torch.arange(len(rows), device=x.device), lengths[rows] - 1]
             out = out.index_copy(0, rows, last)
-        return out.view(*lead, -1)
+        return out
 
 
 class AgentNodeAttention(nn.Module):
