@@ -71,15 +71,21 @@ def sample_from_cdf(
         of zeros returns an arbitrary valid index (callers mask such rows).
     """
     n = 1 if num_samples is None else num_samples
+    u = random_like("uniform", (*cdf.shape[:-1], n), cdf, generator)
+    idx = invert_cdf(cdf, u)
+    return idx.squeeze(-1) if num_samples is None else idx
+
+
+def invert_cdf(cdf: Tensor, u: Tensor) -> Tensor:
+    """``(..., n)`` indices drawn by uniforms ``u`` (..., n) in [0, 1) from running sums ``cdf`` (..., C)."""
     total = cdf[..., -1:]
-    u = random_like("uniform", (*cdf.shape[:-1], n), cdf, generator) * total
+    u = u * total
     u = torch.minimum(u, torch.nextafter(total, torch.zeros_like(total)))  # keep u < total after rounding
-    if cdf.shape[-1] <= 16 and n == 1:  # a few outgoing edges: counting beats a binary search
+    if cdf.shape[-1] <= 16 and u.shape[-1] == 1:  # a few outgoing edges: counting beats a binary search
         idx = (cdf <= u).sum(-1, keepdim=True)
     else:
         idx = torch.searchsorted(cdf.contiguous(), u.contiguous(), right=True)
-    idx = idx.clamp_max(cdf.shape[-1] - 1)
-    return idx.squeeze(-1) if num_samples is None else idx
+    return idx.clamp_max(cdf.shape[-1] - 1)
 
 
 def sample_categorical(

@@ -17,7 +17,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from predzoo.model.layers import ConcatMLP, sample_categorical, sample_from_cdf, segment_log_softmax
+from predzoo.model.layers import (
+    ConcatMLP,
+    invert_cdf,
+    random_like,
+    sample_categorical,
+    segment_log_softmax,
+)
 from predzoo.model.types import EncoderOutput
 
 #: index of the end state in traversals and in ``gt_edges``.
@@ -140,15 +146,24 @@ def sample_traversals(
     start = sample_categorical(start_node_mask.to(prob.dtype), num_samples, generator)  # (B, S)
     offset = (torch.arange(b, device=start.device) * n)[:, None]
     state = torch.where(has_start, start + offset, END).reshape(-1)  # (B*S,) flat
-    steps = [state]
+    steps = state.new_full((horizon, b * num_samples), END)  # time-major, flat node ids
+    steps[0] = state
     width = next_state.shape[1]
     next_flat = next_state.reshape(-1)
-    for _ in range(1, horizon):
-        row = state.clamp_min(0)
-        choice = sample_from_cdf(cdf.index_select(0, row), generator=generator)
-        state = torch.where(state >= 0, next_flat.index_select(0, row * width + choice), END)
-        steps.append(state)
-    flat = torch.stack(steps, -1).view(b, num_samples, horizon)
+    # only walkers not yet absorbed by the end state are stepped (most of them end early); every walker
+    # still draws its uniform each step, so the draws, and the traversals, do not depend on which are
+    alive = (state >= 0).nonzero().squeeze(-1)
+    node = state[alive]
+    for t in range(1, horizon):
+        u = random_like("uniform", (b * num_samples, 1), cdf, generator)
+        if not len(alive):
+            continue
+        choice = invert_cdf(cdf.index_select(0, node), u.index_select(0, alive)).squeeze(-1)
+        node = next_flat.index_select(0, node * width + choice)
+        steps[t].index_copy_(0, alive, node)
+        going = (node >= 0).nonzero().squeeze(-1)
+        alive, node = alive.index_select(0, going), node.index_select(0, going)
+    flat = steps.t().reshape(b, num_samples, horizon)
     return torch.where(flat >= 0, flat - offset[..., None], END)
 
 
