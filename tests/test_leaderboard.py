@@ -167,7 +167,12 @@ def run_metrics(out: Path, name: str) -> dict[str, float]:
 
 
 def md_rows(path: Path) -> list[dict[str, str]]:
-    lines = [ln for ln in path.read_text().splitlines() if ln.startswith("|")]
+    return md_rows_of(path.read_text())
+
+
+def md_rows_of(text: str) -> list[dict[str, str]]:
+    """The rows of the first Markdown table in ``text``, as header → cell."""
+    lines = [ln for ln in text.splitlines() if ln.startswith("|")]
     cells = [[c.strip() for c in ln.strip("|").split("|")] for ln in lines]
     return [dict(zip(cells[0], row, strict=True)) for row in cells[2:]]
 
@@ -243,6 +248,32 @@ def test_tiny_leaderboard_writes_tables_equal_to_each_runs_metrics(full):
     assert suc["metrics"]["minADE_5"]["verdict"] == INCONCLUSIVE  # paper: 1.35 vs 1.31, but one seed
     assert "Difference from the full model (gat2 + pgp)" in (out / "leaderboard.md").read_text()
     print(f"tiny leaderboard: {seconds:.1f} s")
+
+
+def test_the_report_shows_convergence_curves_wall_time_and_the_command(full, tmp_path):
+    """Issue 11: per model the selected epochs and the last-fifth gain (from each run's log), a figure of
+    every run's validation curve, one run per decoder in full, the sweep's wall time and its command."""
+    plan, records, _, _ = full
+    out = tmp_path / "again"
+    command = "predzoo leaderboard --budget tiny --out again"
+    written = write_report(plan, records, out, command=command)
+    text = (out / "leaderboard.md").read_text()
+    assert f"- command: `{command}`" in text
+    assert re.search(r"^- wall time: \d+:\d\d while runs were training", text, re.M)
+    section = text.split("## Training: did every run converge?")[1].split("\n## ")[0]
+    rows = {r["Model"]: r for r in md_rows_of(section)}
+    assert set(rows) == {"suc + pgp", "gat2 + pgp", "gat2 + lv_only"}  # the finished combinations
+    for name in ("suc-pgp", "gat2-pgp", "gat2-lv_only"):
+        (run_dir,) = (full[2] / "runs").glob(f"{name}-*")
+        log = [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
+        curve = [h["val_minADE_10"] for h in log]
+        row = rows[name.replace("-", " + ", 1)]
+        assert row["selected epochs"] == f"{curve.index(min(curve))} of {len(curve)}"
+        assert float(row["best validation minADE_10"]) == pytest.approx(min(curve), abs=5e-4)
+    assert written["learning-curves.png"].stat().st_size > 1000
+    assert (out / "plots" / "curves" / "gat2-pgp-seed0.png").is_file()
+    assert (out / "plots" / "curves" / "gat2-lv_only-seed0.png").is_file()
+    assert "## What SUMO-town can and cannot show" not in text  # the fixture dataroot is not SUMO-town
 
 
 def test_a_failing_combination_is_reported_with_its_error_and_the_others_finish(full):

@@ -193,7 +193,7 @@ def leaderboard_command(args: argparse.Namespace) -> int:
 
     if args.merge:
         plan, records, shards = merge(args.merge)
-        written = write_report(plan, records, args.out, shards)
+        written = write_report(plan, records, args.out, shards, command=getattr(args, "command_line", None))
         return _summary(args.out, records, written)
 
     check_training_args(args)
@@ -260,5 +260,7 @@ def leaderboard_command(args: argparse.Namespace) -> int:
         with view:
             runner.run()
     finally:
-        written = write_report(plan, runner.records, args.out, [args.shard])
+        written = write_report(
+            plan, runner.records, args.out, [args.shard], command=getattr(args, "command_line", None)
+        )
     return _summary(args.out, runner.records, written)

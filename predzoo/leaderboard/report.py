@@ -35,6 +35,7 @@ from predzoo.data.cache import NUSCENES
 from predzoo.errors import PredzooError
 from predzoo.evaluation.metrics import summarize
 from predzoo.evaluation.per_target import PER_TARGET, load_per_target
+from predzoo.leaderboard.convergence import FLAT, LAST_SHARE, read_convergence, sweep_time
 from predzoo.leaderboard.findings import Finding, compare, findings
 from predzoo.leaderboard.plan import FULL_MODEL, HIGHER_IS_BETTER, Plan, Row, Table
 from predzoo.leaderboard.runner import (
@@ -323,9 +324,17 @@ def _settings(plan: Plan, shards: Sequence[str]) -> list[str]:
 
 
 def write_report(
-    plan: Plan, records: Sequence[RunRecord], out: Path, shards: Sequence[str] = ("1/1",), plots: bool = True
+    plan: Plan,
+    records: Sequence[RunRecord],
+    out: Path,
+    shards: Sequence[str] = ("1/1",),
+    plots: bool = True,
+    command: str | None = None,
 ) -> dict[str, Path]:
-    """Write every output file (see the module docstring); returns them by name."""
+    """Write every output file (see the module docstring); returns them by name.
+
+    :param command: the command line that made the sweep, shown in the report.
+    """
     out = Path(out)
     (out / "tables").mkdir(parents=True, exist_ok=True)
     written: dict[str, Path] = {}
@@ -398,6 +407,7 @@ def write_report(
     order = (DONE, FAILED, INTERRUPTED, TRAINING, EVALUATING, QUEUED, ELSEWHERE)
     reused = sum(1 for r in records if r.state == DONE and r.reused)
     total = sum(r.wall_s or 0.0 for r in records)
+    clock = sweep_time([r.run_dir for r in records if r.state == DONE and r.run_dir])
     parts = [
         "# predzoo leaderboard",
         "",
@@ -405,6 +415,19 @@ def write_report(
         f"- runs: {', '.join(f'{counts[s]} {s}' for s in order if counts.get(s))}"
         + (f" ({reused} finished earlier, reused)" if reused else "")
         + f"; worker time {_seconds(total)}",
+    ]
+    if clock is not None:
+        parts.append(
+            f"- wall time: {_seconds(clock.wall_s)} while runs were training (over every sitting of the sweep)"
+            + (
+                f", plus {_seconds(clock.earlier_attempts_s)} of interrupted attempts that were resumed"
+                if clock.earlier_attempts_s >= 1
+                else ""
+            )
+        )
+    if command:
+        parts.append(f"- command: `{command}`")
+    parts += [
         "",
         f"Cells: mean ± the half-width of the 95 % t-interval over the finished seeds, [the paper's value]; "
         f"**bold**: the best of the column "
@@ -417,6 +440,9 @@ def write_report(
         *(_finding_line(f) for f in found),
         "",
     ]
+    parts += convergence_section(plan, records, out, plots, written)
+    if plan.data.preset:
+        parts += [SUMO_TOWN_CAVEATS, ""]
     failed = [r for r in records if r.state == FAILED]
     if failed:
         parts += ["## Failed runs", ""]
@@ -439,6 +465,92 @@ def write_report(
     write_runs_json(out / RUNS_JSON, plan, list(records), list(shards))
     written[RUNS_JSON] = out / RUNS_JSON
     return written
+
+
+def convergence_section(
+    plan: Plan, records: Sequence[RunRecord], out: Path, plots: bool, written: dict[str, Path]
+) -> list[str]:
+    """Markdown lines: per model, the selected epochs and whether the validation curve flattened
+    (:mod:`~predzoo.leaderboard.convergence`), the curves of every seed, and one run per decoder in full."""
+    recs = by_key(records)
+    per_combo: dict[tuple[str, str], list[tuple[RunRecord, Any]]] = {}
+    for run in plan.runs:
+        rec = recs.get(run.key)
+        conv = read_convergence(rec.run_dir) if rec and rec.state == DONE and rec.run_dir else None
+        if conv is not None:
+            per_combo.setdefault(run.combo, []).append((rec, conv))
+    if not per_combo:
+        return []
+    lines = [
+        "## Training: did every run converge?",
+        "",
+        f"Per model: the epoch each seed's checkpoint was selected at (lowest validation minADE_10 on the "
+        f"model-selection split), and how much that best value still improved over the last "
+        f"{LAST_SHARE:.0%} of the epochs, relative to it (the largest over the seeds): below "
+        f"{FLAT:.0%}, the curve had flattened.",
+        "",
+        "| Model | selected epochs | best validation minADE_10 | gain in the last fifth | flattened |",
+        "|:---|:---|---:|---:|:---|",
+    ]
+    for (enc, dec), runs in per_combo.items():
+        convs = [c for _, c in runs]
+        gains = [c.last_fifth_gain for c in convs]
+        worst = max(gains)
+        best = sum(c.best for c in convs) / len(convs)
+        flat = sum(c.flat for c in convs)
+        lines.append(
+            f"| {enc} + {dec} | {', '.join(str(c.best_epoch) for c in convs)} of {len(convs[0].curve)} "
+            f"| {_fmt(best)} | {worst:.1%} | {flat}/{len(convs)} |"
+        )
+    lines.append("")
+    if not plots:
+        return lines
+    from predzoo.reports.plots import plot_validation_curves
+
+    curves = {
+        f"{enc} + {dec}": [(rec.seed, c.curve, c.finetune_start, c.best_epoch) for rec, c in runs]
+        for (enc, dec), runs in per_combo.items()
+    }
+    png = plot_validation_curves(curves, out / "plots" / "learning-curves.png", "minADE_10")
+    written["learning-curves.png"] = png
+    lines += ["![validation minADE_10 per epoch, every run](plots/learning-curves.png)", ""]
+    shown = {}
+    for (enc, dec), runs in per_combo.items():  # the first seed of each decoder with the full encoder
+        if enc == FULL_MODEL[0] and dec not in shown:
+            shown[dec] = runs[0][0]
+    copied = []
+    for rec in shown.values():
+        src = Path(rec.run_dir) / "curves.png"
+        if src.is_file():
+            dst = out / "plots" / "curves" / f"{rec.name}.png"
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            dst.write_bytes(src.read_bytes())
+            written[f"curves/{rec.name}.png"] = dst
+            copied.append(f"![{rec.name}](plots/curves/{rec.name}.png)")
+    if copied:
+        lines += [
+            f"Training losses and validation metrics per epoch of one run per decoder ({FULL_MODEL[0]} "
+            "encoder, first seed):",
+            "",
+            *copied,
+            "",
+        ]
+    return lines
+
+
+#: what a leaderboard on SUMO-town data can and cannot say, printed under its report
+SUMO_TOWN_CAVEATS = """## What SUMO-town can and cannot show
+
+SUMO-town is simulated traffic written in nuScenes' format (docs/sumo-town.md): synthetic towns whose
+vehicles and pedestrians follow SUMO's car-following, lane-change and walking models, positions without
+perception noise, and a few thousand training targets (3,498 in `quick`) against nuScenes' 32,186. What it
+can show: whether each component *works* as the paper describes (a row that cannot learn its part, a
+decoder whose modes collapse, an ablation whose direction is reversed even here), and orderings between
+rows that differ by more than their intervals. What it cannot show: the paper's values, or differences
+of the size of the paper's encoder rows (0.01–0.03 m of minADE_10), which are far below the spread
+between seeds on a few thousand targets. Off-road rates are stricter than on nuScenes: SUMO-town's
+drivable area is its roads' lanes and its junctions, with no shoulder or wider road surface around them.
+A verdict of "holds" or "contradicted" speaks for this data and this training budget only."""
 
 
 def _finding_line(f: Finding) -> str:

@@ -417,3 +417,40 @@ def plot_learning_curves(history: Sequence[Mapping[str, float]], path: str | Pat
         ax.grid(True, lw=0.3, alpha=0.5)
     title = title or "learning curves (dashed: pre-training → fine-tuning)"
     return _save_panels(fig, axes, len(panels), path, title, fontsize=10)
+
+
+@_default_style
+def plot_validation_curves(
+    curves: Mapping[str, Sequence[tuple[int, Sequence[float], int | None, int]]],
+    path: str | Path,
+    metric: str,
+    title: str = "",
+) -> Path:
+    """One panel per model: the selection metric per epoch of each seed, its selected epoch starred.
+
+    :param curves: model label → one ``(seed, values per epoch, first fine-tuning epoch or None,
+        selected epoch)`` per seed.
+    """
+    labels = list(curves)
+    cols = min(4, max(1, len(labels)))
+    rows = -(-len(labels) // cols)
+    fig = Figure(figsize=(3.0 * cols, 0.8 + 2.3 * rows), dpi=110, layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(rows, cols, squeeze=False, sharey=True)
+    for ax, label in zip(axes.flat, labels, strict=False):
+        for i, (seed, values, switch, best) in enumerate(curves[label]):
+            y = np.asarray(values, float)
+            ax.plot(np.arange(len(y)), y, lw=1.0, color=f"C{i % 10}", label=f"seed {seed}")
+            if 0 <= best < len(y):
+                ax.plot([best], [y[best]], marker="*", ms=8, color=f"C{i % 10}")
+            if switch:
+                ax.axvline(switch - 0.5, color="grey", lw=0.6, ls="--")
+        ax.set_title(label, fontsize=8)
+        ax.set_xlabel("epoch", fontsize=7)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.tick_params(labelsize=7)
+        ax.grid(True, lw=0.3, alpha=0.5)
+    axes.flat[0].set_ylabel(metric, fontsize=7)
+    axes.flat[0].legend(fontsize=6, loc="upper right")
+    title = title or f"validation {metric} per epoch (*: selected epoch; dashed: pre-training → fine-tuning)"
+    return _save_panels(fig, axes, len(labels), path, title, fontsize=9)

@@ -1,0 +1,67 @@
+"""Convergence of leaderboard runs (``predzoo.leaderboard.convergence``) and the report's training section."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from predzoo.leaderboard.convergence import read_convergence, sweep_time
+
+
+def write_log(run_dir, values, stages=None):
+    run_dir.mkdir(parents=True, exist_ok=True)
+    stages = stages or ["finetune"] * len(values)
+    lines = [
+        json.dumps({"epoch": i, "stage": st, "val_minADE_10": v, "train_total": 1.0})
+        for i, (v, st) in enumerate(zip(values, stages, strict=True))
+    ]
+    (run_dir / "log.jsonl").write_text("\n".join(lines) + "\n")
+    return run_dir
+
+
+def test_a_curve_still_falling_at_the_end_has_not_flattened(tmp_path):
+    # 10 epochs: the last fifth is epochs 8 and 9; the best up to epoch 7 is 2.0, the final best 1.5
+    values = [4.0, 3.0, 2.5, 2.2, 2.1, 2.05, 2.02, 2.0, 1.8, 1.5]
+    conv = read_convergence(write_log(tmp_path / "r", values, ["pretrain"] * 3 + ["finetune"] * 7))
+    assert conv.best_epoch == 9 and conv.best == 1.5
+    assert conv.last_fifth_gain == pytest.approx((2.0 - 1.5) / 1.5)
+    assert not conv.flat and conv.finetune_start == 3
+
+
+def test_a_flat_curve_and_a_best_epoch_before_the_last_fifth(tmp_path):
+    values = [3.0, 2.0, 1.5, 1.2, 1.19, 1.2, 1.21, 1.2, 1.195, 1.2]
+    conv = read_convergence(write_log(tmp_path / "r", values))
+    assert conv.best_epoch == 4 and conv.last_fifth_gain == 0.0 and conv.flat
+    assert conv.finetune_start is None  # fine-tuning from the first epoch: no stage switch to mark
+
+
+def test_missing_corrupt_or_metricless_logs_give_none(tmp_path):
+    assert read_convergence(tmp_path / "nothing") is None
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "log.jsonl").write_text("{not json\n")
+    assert read_convergence(tmp_path / "bad") is None
+    assert read_convergence(write_log(tmp_path / "nan", [math.nan, math.nan])) is None
+
+
+def write_status(run_dir, started, finished, wall_s):
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "status.json").write_text(
+        json.dumps({"state": "done", "started": started, "finished": finished, "wall_s": wall_s})
+    )
+    return run_dir
+
+
+def test_sweep_time_is_the_union_of_the_runs_intervals_and_counts_resumed_attempts(tmp_path):
+    runs = [
+        write_status(tmp_path / "a", 0.0, 100.0, 100.0),  # two runs side by side ...
+        write_status(tmp_path / "b", 10.0, 120.0, 110.0),
+        write_status(tmp_path / "c", 1000.0, 1050.0, 80.0),  # ... a later sitting, resumed: 30 s earlier
+        tmp_path / "missing",
+    ]
+    (tmp_path / "missing").mkdir()
+    clock = sweep_time(runs)
+    assert clock.wall_s == pytest.approx(120.0 + 50.0)  # the gap between sittings does not count
+    assert clock.earlier_attempts_s == pytest.approx(30.0)
+    assert sweep_time([tmp_path / "missing"]) is None
