@@ -45,23 +45,57 @@ def test_missing_corrupt_or_metricless_logs_give_none(tmp_path):
     assert read_convergence(write_log(tmp_path / "nan", [math.nan, math.nan])) is None
 
 
-def write_status(run_dir, started, finished, wall_s):
+def test_the_last_fifth_has_at_least_one_epoch_and_epochs_are_placed_by_number(tmp_path):
+    conv = read_convergence(write_log(tmp_path / "two", [3.0, 1.0]))  # a 2-epoch run: the last epoch
+    assert conv.last_fifth_gain == pytest.approx(2.0) and not conv.flat
+    assert math.isnan(read_convergence(write_log(tmp_path / "one", [2.0])).last_fifth_gain)
+    # a run killed between its checkpoint and its log line skips an epoch; a resumed one may log one twice
+    run = write_log(tmp_path / "gap", [3.0, 2.0, 1.0])
+    lines = (run / "log.jsonl").read_text().splitlines()
+    records = [json.loads(line) for line in lines]
+    records[2]["epoch"] = 3
+    records.append({"epoch": 3, "stage": "finetune", "val_minADE_10": 0.9})
+    (run / "log.jsonl").write_text("\n".join(map(json.dumps, records)) + "\n")
+    conv = read_convergence(run)
+    assert conv.best_epoch == 3 and conv.best == 0.9 and len(conv.curve) == 4 and math.isnan(conv.curve[2])
+
+
+def write_status(run_dir, started, finished, wall_s, spans=None):
     run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "status.json").write_text(
-        json.dumps({"state": "done", "started": started, "finished": finished, "wall_s": wall_s})
-    )
+    status = {"state": "done", "started": started, "finished": finished, "wall_s": wall_s}
+    if spans is not None:
+        status["spans"] = spans
+    (run_dir / "status.json").write_text(json.dumps(status))
     return run_dir
 
 
-def test_sweep_time_is_the_union_of_the_runs_intervals_and_counts_resumed_attempts(tmp_path):
+def test_sweep_time_is_the_union_of_every_attempt_of_every_run(tmp_path):
     runs = [
-        write_status(tmp_path / "a", 0.0, 100.0, 100.0),  # two runs side by side ...
+        write_status(tmp_path / "a", 0.0, 100.0, 100.0),  # two runs side by side (no spans: older) ...
         write_status(tmp_path / "b", 10.0, 120.0, 110.0),
-        write_status(tmp_path / "c", 1000.0, 1050.0, 80.0),  # ... a later sitting, resumed: 30 s earlier
+        # ... one killed in the first sitting (0–50 s) and finished in a second (1000–1050 s)
+        write_status(tmp_path / "c", 1000.0, 1050.0, 100.0, spans=[[0.0, 50.0], [1000.0, 1050.0]]),
         tmp_path / "missing",
     ]
     (tmp_path / "missing").mkdir()
     clock = sweep_time(runs)
     assert clock.wall_s == pytest.approx(120.0 + 50.0)  # the gap between sittings does not count
-    assert clock.earlier_attempts_s == pytest.approx(30.0)
+    assert clock.runs == 3
     assert sweep_time([tmp_path / "missing"]) is None
+
+
+def test_a_killed_attempt_is_closed_at_its_last_training_write(tmp_path):
+    """A worker killed without a word leaves ``running``; the next attempt closes its span at the last
+    time training wrote its log or checkpoints (not at files the runner rewrites on relaunch)."""
+    import os
+
+    from predzoo.leaderboard.worker import killed_attempt_closed
+
+    run = tmp_path / "r"
+    run.mkdir()
+    (run / "log.jsonl").write_text("{}\n")
+    os.utime(run / "log.jsonl", (500.0, 500.0))
+    (run / "spec.json").write_text("{}")  # rewritten at relaunch: now
+    status = {"state": "running", "started": 100.0, "spans": [[0.0, 50.0]]}
+    assert killed_attempt_closed(run, status) == [[0.0, 50.0], [100.0, 500.0]]
+    assert killed_attempt_closed(run, {**status, "state": "interrupted"}) == [[0.0, 50.0]]

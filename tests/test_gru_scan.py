@@ -67,11 +67,42 @@ def test_edge_masks(mask):
     assert_equivalent(enc, torch.randn(*mask.shape, 3), mask)
 
 
-def test_no_valid_step_gives_zeros_and_no_gradient_to_the_weights():
+def test_no_valid_step_gives_zeros_that_no_weight_takes_part_in():
     enc = SequenceEncoder(3, 4, 5)
-    x = torch.randn(4, 6, 3, requires_grad=True)
-    out = enc.packed(x, torch.zeros(4, 6, dtype=torch.bool))
+    out = enc.packed(torch.randn(4, 6, 3), torch.zeros(4, 6, dtype=torch.bool))
     assert torch.equal(out, torch.zeros(4, 5))
+    assert not out.requires_grad  # no weight took part: nothing to back-propagate
+
+
+def test_float64_gradcheck_of_the_scan_with_unequal_lengths():
+    """The hand-written backward against finite differences, for the input and every weight."""
+    torch.manual_seed(0)
+    gru = torch.nn.GRU(3, 4).double()
+    sizes = [5, 3, 3, 2, 1]  # five sequences of lengths 5, 4, 3, 1, 1
+    x = torch.randn(sum(sizes), 3, dtype=torch.double, requires_grad=True)
+    weights = [gru.weight_ih_l0, gru.bias_ih_l0, gru.weight_hh_l0, gru.bias_hh_l0]
+
+    def scan(x, *w):
+        for p, value in zip(weights, w, strict=True):
+            p.data = value
+        from predzoo.model.gru import _GRUScan
+
+        return _GRUScan.apply(x, sizes, *w)
+
+    inputs = (x, *(w.detach().clone().requires_grad_() for w in weights))
+    assert torch.autograd.gradcheck(scan, inputs)
+
+
+def test_gradients_reach_the_weights_when_the_input_needs_none():
+    torch.manual_seed(1)
+    enc = SequenceEncoder(3, 4, 5)
+    x, mask = torch.randn(7, 6, 3), torch.rand(7, 6) < 0.7
+    enc.packed(x, mask).sum().backward()
+    fast = [p.grad.clone() for p in enc.parameters()]
+    enc.zero_grad()
+    enc.padded(x, mask).sum().backward()
+    for a, b in zip(fast, [p.grad for p in enc.parameters()], strict=True):
+        torch.testing.assert_close(a, b, **TOL_GRAD)
 
 
 def test_fixture_batch_sequences():

@@ -256,10 +256,16 @@ def test_the_report_shows_convergence_curves_wall_time_and_the_command(full, tmp
     plan, records, _, _ = full
     out = tmp_path / "again"
     command = "predzoo leaderboard --budget tiny --out again"
-    written = write_report(plan, records, out, command=command)
+    written = write_report(plan, records, out, commands=[command])
     text = (out / "leaderboard.md").read_text()
     assert f"- command: `{command}`" in text
-    assert re.search(r"^- wall time: \d+:\d\d while runs were training", text, re.M)
+    assert json.loads((out / "runs.json").read_text())["commands"] == [command]
+    assert re.search(r"^- wall time: \d+:\d\d with at least one run training", text, re.M)
+    # a second sitting's command is listed after the first's; a repeated one once
+    text = (
+        write_report(plan, records, out, commands=[command, "predzoo leaderboard --more"])["leaderboard.md"]
+    ).read_text()
+    assert f"- commands:\n  - `{command}`\n  - `predzoo leaderboard --more`\n" in text
     section = text.split("## Training: did every run converge?")[1].split("\n## ")[0]
     rows = {r["Model"]: r for r in md_rows_of(section)}
     assert set(rows) == {"suc + pgp", "gat2 + pgp", "gat2 + lv_only"}  # the finished combinations
@@ -268,8 +274,11 @@ def test_the_report_shows_convergence_curves_wall_time_and_the_command(full, tmp
         log = [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
         curve = [h["val_minADE_10"] for h in log]
         row = rows[name.replace("-", " + ", 1)]
-        assert row["selected epochs"] == f"{curve.index(min(curve))} of {len(curve)}"
-        assert float(row["best validation minADE_10"]) == pytest.approx(min(curve), abs=5e-4)
+        assert row["selected epoch"] == f"{curve.index(min(curve)) + 1}/{len(curve)}"
+        assert float(row["best validation minADE_10 (mean)"]) == pytest.approx(min(curve), abs=5e-4)
+        status = json.loads((run_dir / "status.json").read_text())
+        (span,) = status["spans"]  # the worker keeps every attempt's span
+        assert span[0] == status["started"] and span[1] >= status["finished"] - 1
     assert written["learning-curves.png"].stat().st_size > 1000
     assert (out / "plots" / "curves" / "gat2-pgp-seed0.png").is_file()
     assert (out / "plots" / "curves" / "gat2-lv_only-seed0.png").is_file()

@@ -163,12 +163,23 @@ def _source(args: argparse.Namespace) -> tuple[Any, str | None]:
     return pipeline.DataSource(args.dataroot, args.version, *names, dataset=args.dataset), None
 
 
+def _commands(args: argparse.Namespace) -> list[str]:
+    """This command line, and for ``--merge`` first those of the shards it joins (from their runs.json)."""
+    from predzoo.leaderboard.runner import RUNS_JSON, recorded_commands
+
+    shards = [c for d in args.merge or [] for c in recorded_commands(Path(d) / RUNS_JSON)]
+    mine = getattr(args, "command_line", None)
+    return [*shards, *([mine] if mine else [])]
+
+
 def _summary(out: Path, records: list[Any], written: dict[str, Path]) -> int:
     from predzoo.leaderboard.runner import DONE, ELSEWHERE, FAILED
 
     failed = [r for r in records if r.state == FAILED]
     done = sum(r.state == DONE for r in records)
-    text = (out / "leaderboard.md").read_text().split("## Failed runs")[0].split("## Runs")[0]
+    text = (out / "leaderboard.md").read_text()
+    for later in ("## Training: did every run converge?", "## Failed runs", "## Runs"):
+        text = text.split(later)[0]  # the console gets the tables and findings; the file has the rest
     console.print(Markdown(text))
     for r in failed:
         console.print(f"[bold red]failed[/] {r.name}: {r.error}", soft_wrap=True, highlight=False)
@@ -193,7 +204,7 @@ def leaderboard_command(args: argparse.Namespace) -> int:
 
     if args.merge:
         plan, records, shards = merge(args.merge)
-        written = write_report(plan, records, args.out, shards, command=getattr(args, "command_line", None))
+        written = write_report(plan, records, args.out, shards, commands=_commands(args))
         return _summary(args.out, records, written)
 
     check_training_args(args)
@@ -260,7 +271,5 @@ def leaderboard_command(args: argparse.Namespace) -> int:
         with view:
             runner.run()
     finally:
-        written = write_report(
-            plan, runner.records, args.out, [args.shard], command=getattr(args, "command_line", None)
-        )
+        written = write_report(plan, runner.records, args.out, [args.shard], commands=_commands(args))
     return _summary(args.out, runner.records, written)

@@ -6,9 +6,10 @@ Written into ``--out``::
     tables/<table>.md|.csv    one file each per table (no paths or timings, so shards merge to the same bytes)
     plots/<table>.png         bar charts of each table's columns (95 % intervals over seeds as error bars)
     plots/<table>-vs-full.png each row's difference from the full model, with its 95 % interval
+    plots/learning-curves.png every run's validation curve; plots/curves/<run>.png one run per decoder
     findings.json             the findings, machine-readable
     comparisons.json          each row minus the full model, per metric: estimate, interval, verdict
-    runs.json                 the plan and every run's record (written by the runner, rewritten here)
+    runs.json                 the plan, every run's record and the command lines (the runner writes it too)
 
 A Markdown cell is ``mean ± h`` over the finished seeds, h the half-width of the 95 % Student-t
 interval (just the mean for one seed), then the paper's value in brackets where the row has one; the
@@ -25,6 +26,7 @@ import csv
 import dataclasses
 import io
 import json
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,10 +50,12 @@ from predzoo.leaderboard.runner import (
     RUNS_JSON,
     TRAINING,
     RunRecord,
+    recorded_commands,
     write_runs_json,
 )
 from predzoo.leaderboard.stats import HOLDS, INCONCLUSIVE, MIN_SEEDS, PerTarget, t_interval, verdict
 from predzoo.leaderboard.worker import write_json
+from predzoo.training.trainer import SELECT_METRIC
 
 DIGITS = 3
 BASELINE_LABEL = "Constant velocity (reference)"
@@ -329,13 +333,15 @@ def write_report(
     out: Path,
     shards: Sequence[str] = ("1/1",),
     plots: bool = True,
-    command: str | None = None,
+    commands: Sequence[str] = (),
 ) -> dict[str, Path]:
     """Write every output file (see the module docstring); returns them by name.
 
-    :param command: the command line that made the sweep, shown in the report.
+    :param commands: the command lines that worked on this sweep now; the report lists them after those
+        ``runs.json`` already records (earlier sittings, or the shards of a ``--merge``).
     """
     out = Path(out)
+    commands = list(dict.fromkeys([*recorded_commands(out / RUNS_JSON), *commands]))
     (out / "tables").mkdir(parents=True, exist_ok=True)
     written: dict[str, Path] = {}
     sections = []
@@ -407,7 +413,7 @@ def write_report(
     order = (DONE, FAILED, INTERRUPTED, TRAINING, EVALUATING, QUEUED, ELSEWHERE)
     reused = sum(1 for r in records if r.state == DONE and r.reused)
     total = sum(r.wall_s or 0.0 for r in records)
-    clock = sweep_time([r.run_dir for r in records if r.state == DONE and r.run_dir])
+    clock = sweep_time([r.run_dir for r in records if r.run_dir])
     parts = [
         "# predzoo leaderboard",
         "",
@@ -418,15 +424,13 @@ def write_report(
     ]
     if clock is not None:
         parts.append(
-            f"- wall time: {_seconds(clock.wall_s)} while runs were training (over every sitting of the sweep)"
-            + (
-                f", plus {_seconds(clock.earlier_attempts_s)} of interrupted attempts that were resumed"
-                if clock.earlier_attempts_s >= 1
-                else ""
-            )
+            f"- wall time: {_seconds(clock.wall_s)} with at least one run training, over every sitting "
+            f"of the sweep ({clock.runs} of {len(records)} runs timed)"
         )
-    if command:
-        parts.append(f"- command: `{command}`")
+    if len(commands) == 1:
+        parts.append(f"- command: `{commands[0]}`")
+    elif commands:
+        parts += ["- commands:", *(f"  - `{c}`" for c in commands)]
     parts += [
         "",
         f"Cells: mean ± the half-width of the 95 % t-interval over the finished seeds, [the paper's value]; "
@@ -462,7 +466,7 @@ def write_report(
         )
     (out / "leaderboard.md").write_text("\n".join(parts) + "\n")
     written["leaderboard.md"] = out / "leaderboard.md"
-    write_runs_json(out / RUNS_JSON, plan, list(records), list(shards))
+    write_runs_json(out / RUNS_JSON, plan, list(records), list(shards), commands)
     written[RUNS_JSON] = out / RUNS_JSON
     return written
 
@@ -471,7 +475,8 @@ def convergence_section(
     plan: Plan, records: Sequence[RunRecord], out: Path, plots: bool, written: dict[str, Path]
 ) -> list[str]:
     """Markdown lines: per model, the selected epochs and whether the validation curve flattened
-    (:mod:`~predzoo.leaderboard.convergence`), the curves of every seed, and one run per decoder in full."""
+    (:mod:`~predzoo.leaderboard.convergence`), the curves of every seed, and one run of each decoder
+    trained with the full model's encoder in full (losses and every validation metric)."""
     recs = by_key(records)
     per_combo: dict[tuple[str, str], list[tuple[RunRecord, Any]]] = {}
     for run in plan.runs:
@@ -481,27 +486,27 @@ def convergence_section(
             per_combo.setdefault(run.combo, []).append((rec, conv))
     if not per_combo:
         return []
+    metric = SELECT_METRIC
     lines = [
         "## Training: did every run converge?",
         "",
-        f"Per model: the epoch each seed's checkpoint was selected at (lowest validation minADE_10 on the "
-        f"model-selection split), and how much that best value still improved over the last "
-        f"{LAST_SHARE:.0%} of the epochs, relative to it (the largest over the seeds): below "
-        f"{FLAT:.0%}, the curve had flattened.",
+        f"Per model: the epoch (of all its epochs) at which each seed's checkpoint was selected, by the "
+        f"lowest validation {metric} on the model-selection split; that best {metric}, averaged over the "
+        f"seeds; and how much it still improved over the last {LAST_SHARE:.0%} of the epochs, relative "
+        f"to it (the largest over the seeds; a curve had flattened below {FLAT:.0%}).",
         "",
-        "| Model | selected epochs | best validation minADE_10 | gain in the last fifth | flattened |",
+        f"| Model | selected epoch | best validation {metric} (mean) | gain in the last "
+        f"{LAST_SHARE:.0%} | flattened |",
         "|:---|:---|---:|---:|:---|",
     ]
     for (enc, dec), runs in per_combo.items():
         convs = [c for _, c in runs]
-        gains = [c.last_fifth_gain for c in convs]
-        worst = max(gains)
+        gains = [c.last_fifth_gain for c in convs if math.isfinite(c.last_fifth_gain)]
         best = sum(c.best for c in convs) / len(convs)
-        flat = sum(c.flat for c in convs)
-        lines.append(
-            f"| {enc} + {dec} | {', '.join(str(c.best_epoch) for c in convs)} of {len(convs[0].curve)} "
-            f"| {_fmt(best)} | {worst:.1%} | {flat}/{len(convs)} |"
-        )
+        epochs = ", ".join(f"{c.best_epoch + 1}/{len(c.curve)}" for c in convs)
+        gain = f"{max(gains):.1%}" if gains else "–"
+        flat = f"{sum(c.flat for c in convs)}/{len(gains)}" if gains else "–"
+        lines.append(f"| {enc} + {dec} | {epochs} | {_fmt(best)} | {gain} | {flat} |")
     lines.append("")
     if not plots:
         return lines
@@ -511,11 +516,11 @@ def convergence_section(
         f"{enc} + {dec}": [(rec.seed, c.curve, c.finetune_start, c.best_epoch) for rec, c in runs]
         for (enc, dec), runs in per_combo.items()
     }
-    png = plot_validation_curves(curves, out / "plots" / "learning-curves.png", "minADE_10")
+    png = plot_validation_curves(curves, out / "plots" / "learning-curves.png", metric)
     written["learning-curves.png"] = png
-    lines += ["![validation minADE_10 per epoch, every run](plots/learning-curves.png)", ""]
+    lines += [f"![validation {metric} per epoch, every run](plots/learning-curves.png)", ""]
     shown = {}
-    for (enc, dec), runs in per_combo.items():  # the first seed of each decoder with the full encoder
+    for (enc, dec), runs in per_combo.items():  # each decoder's first logged run with the full encoder
         if enc == FULL_MODEL[0] and dec not in shown:
             shown[dec] = runs[0][0]
     copied = []
@@ -529,8 +534,8 @@ def convergence_section(
             copied.append(f"![{rec.name}](plots/curves/{rec.name}.png)")
     if copied:
         lines += [
-            f"Training losses and validation metrics per epoch of one run per decoder ({FULL_MODEL[0]} "
-            "encoder, first seed):",
+            f"Training losses and validation metrics per epoch of one run per decoder (with the "
+            f"{FULL_MODEL[0]} encoder, its first finished seed):",
             "",
             *copied,
             "",

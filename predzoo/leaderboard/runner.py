@@ -19,7 +19,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -115,17 +115,35 @@ def _load_done(rec: RunRecord, run_dir: Path, data: dict[str, Any]) -> None:
 
 
 def write_runs_json(
-    path: Path, plan: Plan, records: list[RunRecord], shards: list[str] | None = None
+    path: Path,
+    plan: Plan,
+    records: list[RunRecord],
+    shards: list[str] | None = None,
+    commands: Sequence[str] | None = None,
 ) -> None:
+    """Write ``runs.json``: the plan, every record, the shards and the command lines that worked on this
+    output (``commands``; ``None`` keeps those the file already lists)."""
+    if commands is None:
+        commands = recorded_commands(path)
     write_json(
         path,
         {
             "predzoo_version": __version__,
             "shards": shards or ["1/1"],
+            "commands": list(commands),
             "plan": plan.to_json(),
             "runs": [r.to_json() for r in records],
         },
     )
+
+
+def recorded_commands(path: Path) -> list[str]:
+    """The command lines a ``runs.json`` lists (none when it is missing, unreadable or older)."""
+    try:
+        commands = json.loads(Path(path).read_text()).get("commands", [])
+    except (OSError, ValueError, AttributeError):
+        return []
+    return [c for c in commands if isinstance(c, str)] if isinstance(commands, list) else []
 
 
 def prepare_caches(

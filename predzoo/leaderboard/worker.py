@@ -62,6 +62,28 @@ def write_json(path: Path, data: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
+#: files a training attempt rewrites as it goes (each epoch), which date its last sign of life: the
+#: trainer's ``HISTORY``, ``LAST`` and ``BEST`` (named here, not imported: this module loads before torch)
+TRAINING_OUTPUTS = ("log.jsonl", "last.pt", "best.pt")
+
+
+def killed_attempt_closed(run_dir: Path, status: dict[str, Any]) -> list[list[float]]:
+    """The run's worker time spans, ``[start, end]`` per attempt, with that of an attempt that was killed
+    without a word (state still ``running``: SIGKILL, a lost machine) closed at the last time training
+    wrote its log or checkpoints.
+
+    Only called under the run's lock, so a ``running`` state is never a live process's.
+    """
+    spans = [list(map(float, s)) for s in status.get("spans") or []]
+    start = status.get("started")
+    if status.get("state") == "running" and isinstance(start, int | float):
+        written = [p.stat().st_mtime for p in map(run_dir.joinpath, TRAINING_OUTPUTS) if p.is_file()]
+        end = max(written, default=start)
+        if end > start:
+            spans.append([float(start), end])
+    return spans
+
+
 def update_status(run_dir: Path, **fields: Any) -> dict[str, Any]:
     status = read_json(run_dir / STATUS) or {}
     status.update(fields)
@@ -173,6 +195,9 @@ def run_spec(spec_path: Path) -> int:
             return 3
         before = read_json(run_dir / STATUS) or {}
         attempts, wall = int(before.get("attempts", 0)) + 1, float(before.get("wall_s") or 0.0)
+        spans = killed_attempt_closed(run_dir, before)
+        wall += sum(b - a for a, b in spans[len(before.get("spans") or []) :])
+        started = time.time()
         update_status(
             run_dir,
             key=spec["key"],
@@ -180,29 +205,31 @@ def run_spec(spec_path: Path) -> int:
             attempts=attempts,
             error=None,
             pid=os.getpid(),
-            started=time.time(),
+            started=started,
+            spans=spans,
+            wall_s=wall,
         )
         t0 = time.perf_counter()
+
+        def ended(state: str, **fields: Any) -> float:
+            seconds = wall + time.perf_counter() - t0
+            now = time.time()
+            update_status(run_dir, state=state, wall_s=seconds, spans=[*spans, [started, now]], **fields)
+            return seconds
+
         try:
             metrics = work(spec, run_dir)
         except KeyboardInterrupt:
-            update_status(run_dir, state="interrupted", wall_s=wall + time.perf_counter() - t0)
+            ended("interrupted")
             emit({"event": "interrupted"})
             return 130
         except Exception as exc:
             error = f"{type(exc).__name__}: {exc}"
             traceback.print_exc()
-            update_status(
-                run_dir,
-                state="failed",
-                error=error,
-                wall_s=wall + time.perf_counter() - t0,
-                finished=time.time(),
-            )
+            ended("failed", error=error, finished=time.time())
             emit({"event": "failed", "error": error})
             return 1
-        seconds = wall + time.perf_counter() - t0
-        update_status(run_dir, state="done", wall_s=seconds, finished=time.time())
+        seconds = ended("done", finished=time.time())
         emit({"event": "done", "wall_s": seconds, "minADE_10": metrics.get("minADE_10")})
     return 0
 

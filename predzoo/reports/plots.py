@@ -436,7 +436,7 @@ def plot_validation_curves(
     rows = -(-len(labels) // cols)
     fig = Figure(figsize=(3.0 * cols, 0.8 + 2.3 * rows), dpi=110, layout="constrained")
     FigureCanvasAgg(fig)
-    axes = fig.subplots(rows, cols, squeeze=False, sharey=True)
+    axes = fig.subplots(rows, cols, squeeze=False)
     for ax, label in zip(axes.flat, labels, strict=False):
         for i, (seed, values, switch, best) in enumerate(curves[label]):
             y = np.asarray(values, float)
@@ -450,7 +450,8 @@ def plot_validation_curves(
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.tick_params(labelsize=7)
         ax.grid(True, lw=0.3, alpha=0.5)
-    axes.flat[0].set_ylabel(metric, fontsize=7)
+    for ax in axes[:, 0]:
+        ax.set_ylabel(metric, fontsize=7)
     axes.flat[0].legend(fontsize=6, loc="upper right")
     title = title or f"validation {metric} per epoch (*: selected epoch; dashed: pre-training → fine-tuning)"
     return _save_panels(fig, axes, len(labels), path, title, fontsize=9)

@@ -42,6 +42,8 @@ SELECT_METRIC = "minADE_10"
 Event = dict[str, Any]
 #: the learning-curve figure of a run folder, redrawn every epoch.
 CURVES = "curves.png"
+#: one JSON record per epoch (losses, validation metrics, timings), appended as training goes
+HISTORY = "log.jsonl"
 
 
 class _LossStep(nn.Module):
@@ -228,7 +230,7 @@ def train(
             if improved:
                 save_atomic(ckpt, out / BEST)
             save_atomic(ckpt, last)  # last, so that a kill between the two never loses the best
-            with open(out / "log.jsonl", "a") as log:
+            with open(out / HISTORY, "a") as log:
                 log.write(json.dumps({**record, **timing}) + "\n")
             plot_learning_curves(
                 history, out / CURVES, title=f"{run.encoder} + {run.decoder}, seed {run.seed}"
