@@ -285,6 +285,28 @@ def test_the_report_shows_convergence_curves_wall_time_and_the_command(full, tmp
     assert "## What SUMO-town can and cannot show" not in text  # the fixture dataroot is not SUMO-town
 
 
+def test_the_forkserver_preloads_every_predzoo_module_a_run_imports(full, tmp_path):
+    """A run forked by the forkserver must import no predzoo module from disk: one that did would mix the
+    code the sweep started with (preloaded) and whatever the checkout holds now (a sweep broke that way
+    when the checkout was edited mid-sweep: ``ImportError: cannot import name ...``)."""
+    _, _, out, _ = full
+    (run_dir,) = (out / "runs").glob("gat2-pgp-*")
+    spec = json.loads((run_dir / "spec.json").read_text())
+    script = f"""
+import importlib, json, sys
+from pathlib import Path
+from predzoo.leaderboard.worker import PRELOAD, work
+for name in PRELOAD:
+    importlib.import_module(name)
+before = {{m for m in sys.modules if m.startswith("predzoo")}}
+work(json.loads({json.dumps(json.dumps(spec))}), Path({str(tmp_path)!r}))
+print(json.dumps(sorted(m for m in sys.modules if m.startswith("predzoo") and m not in before)))
+"""
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, check=True)
+    assert json.loads(done.stdout.strip().splitlines()[-1]) == []
+
+
 def test_a_failing_combination_is_reported_with_its_error_and_the_others_finish(full):
     _, records, out, _ = full
     by_name = {r.name: r for r in records}

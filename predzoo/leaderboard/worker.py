@@ -32,15 +32,26 @@ from pathlib import Path
 from typing import Any
 
 SPEC, STATUS, METRICS, LOCK, LOG = "spec.json", "status.json", "metrics.json", ".lock", "worker.log"
-#: what the forkserver imports once for every run it forks (the slow imports of a run).
+#: what the forkserver imports once for every run it forks: the slow imports of a run, and every
+#: predzoo module a run uses, so that all runs of a sweep run the code as it was when the sweep started
+#: (a checkout edited mid-sweep would otherwise mix old modules, imported here, with new ones read from
+#: disk in each run).
 PRELOAD = (
     "torch",
     "torch_geometric",
+    "predzoo.leaderboard",
     "predzoo.training.trainer",
     "predzoo.evaluation.report",
+    "predzoo.evaluation.evaluate",
+    "predzoo.reports.plots",
     "predzoo.registry",
     "predzoo_plugins.graph_layers",
     "predzoo_plugins.decoders.pgp",
+    "predzoo_plugins.decoders.mtp",
+    "predzoo_plugins.decoders.lv_only",
+    "predzoo_plugins.decoders.traversal_only",
+    "predzoo_plugins.decoders.goals_lv",
+    "predzoo_plugins.datasets.av2",
 )
 #: at most one ``step`` event per this many seconds reaches the parent.
 STEP_EVERY_S = 0.5
