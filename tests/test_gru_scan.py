@@ -128,3 +128,13 @@ def test_packed_layout_matches_pack_padded_sequence():
     _, h = gru(packed)
     ours = gru_last_state(packed.data, packed.batch_sizes.tolist(), gru)
     torch.testing.assert_close(ours, h[0], **TOL_OUT)
+
+
+def test_the_scan_runs_on_another_device_than_the_cpu():
+    """No CPU-only constant in the scan: with gradients, on the ``meta`` device (shapes only), it runs."""
+    gru = torch.nn.GRU(3, 4).to("meta")
+    x = torch.randn(9, 3, device="meta", requires_grad=True)
+    out = gru_last_state(x, [4, 3, 2], gru)
+    assert out.shape == (4, 4) and out.device.type == "meta"
+    with torch.no_grad():
+        assert gru_last_state(x, [4, 3, 2], gru).device.type == "meta"

@@ -8,6 +8,7 @@ import math
 import pytest
 import torch
 
+import predzoo.model.policy as policy_module
 from predzoo.data.batch import PROXIMAL, collate
 from predzoo.model import EncoderConfig
 from predzoo.model.layers import (
@@ -71,36 +72,23 @@ def test_sampled_traversals_follow_existing_edges(proximal):
     assert (trav == END).any() and (trav[:, :, 1] >= 0).any()
 
 
-def _every_walker_rollout(pol, start_node_mask, num_samples, horizon, generator):
-    """The straightforward roll-out: every walker stepped every step, absorbed ones included."""
-    from predzoo.model.layers import sample_from_cdf
-
-    b, n = pol.shape
-    next_state, prob = pol.transition_table()
-    cdf = prob.cumsum(-1)
-    start = sample_categorical(start_node_mask.to(prob.dtype), num_samples, generator)
-    offset = (torch.arange(b) * n)[:, None]
-    state = torch.where(start_node_mask.any(-1, keepdim=True), start + offset, END).reshape(-1)
-    steps, width = [state], next_state.shape[1]
-    for _ in range(1, horizon):
-        row = state.clamp_min(0)
-        choice = sample_from_cdf(cdf.index_select(0, row), generator=generator)
-        state = torch.where(state >= 0, next_state.reshape(-1)[row * width + choice], END)
-        steps.append(state)
-    flat = torch.stack(steps, -1).view(b, num_samples, horizon)
-    return torch.where(flat >= 0, flat - offset[..., None], END)
-
-
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_rollout_of_live_walkers_only_equals_stepping_every_walker(seed):
+def test_rollout_of_live_walkers_only_equals_stepping_every_walker(seed, monkeypatch):
     """Stepping only the walkers not yet at the end state (issue 10) draws the same traversals."""
     _, enc, pol = encode(seed=seed)
     mask = enc.start_node_mask.clone()
     mask[1] = False  # a batch element without start nodes: all END
-    fast = sample_traversals(pol, mask, 300, 15, torch.Generator().manual_seed(seed))
-    ref = _every_walker_rollout(pol, mask, 300, 15, torch.Generator().manual_seed(seed))
+    gen_fast, gen_ref = torch.Generator().manual_seed(seed), torch.Generator().manual_seed(seed)
+    fast = sample_traversals(pol, mask, 300, 15, gen_fast)
+    with monkeypatch.context() as m:  # the reference: every walker stepped every step
+        m.setattr(policy_module, "_live_walkers", policy_module.every_walker)
+        ref = sample_traversals(pol, mask, 300, 15, gen_ref)
     assert torch.equal(fast, ref)
+    assert torch.equal(gen_fast.get_state(), gen_ref.get_state())  # the same draws, so later ones agree
     assert (fast[1] == END).all() and (fast[0, :, 0] >= 0).all()
+    # all walkers absorbed early: the remaining steps still draw, and the result is all END after them
+    short = sample_traversals(pol, torch.zeros_like(mask), 50, 15, torch.Generator().manual_seed(seed))
+    assert (short == END).all()
 
 
 def test_transition_table_matches_edge_probabilities():

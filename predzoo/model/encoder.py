@@ -75,7 +75,7 @@ class SequenceEncoder(nn.Module):
     def forward(self, x: Tensor, mask: Tensor) -> Tensor:
         lead, (t, f) = x.shape[:-2], x.shape[-2:]
         x, mask = x.reshape(-1, t, f), mask.reshape(-1, t)
-        encode = self.padded if x.is_cuda else self.packed
+        encode = self.packed if x.device.type == "cpu" else self.padded
         return encode(x, mask).view(*lead, -1)
 
     def packed(self, x: Tensor, mask: Tensor) -> Tensor:
@@ -97,8 +97,8 @@ class SequenceEncoder(nn.Module):
         return out.index_copy(0, order, last)
 
     def padded(self, x: Tensor, mask: Tensor) -> Tensor:
-        """The same with ``nn.GRU`` over each sequence's valid steps moved to the front (cuDNN on a GPU;
-        the reference the packed scan is tested against)."""
+        """The same with ``nn.GRU`` over each sequence's valid steps moved to the front (off the CPU, e.g.
+        cuDNN on a GPU; and the reference the packed scan is tested against)."""
         f = x.shape[-1]
         lengths = mask.sum(-1)
         rows = (lengths > 0).nonzero().squeeze(-1)

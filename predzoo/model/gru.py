@@ -12,8 +12,8 @@ its backward was the largest single cost of a training step (issue 10). This sca
 
 The arithmetic is ``nn.GRU``'s (PyTorch's gate order r, z, n; ``n = tanh(W_in x + b_in + r ⊙ (W_hn h +
 b_hn))``, ``h' = (1 − z) ⊙ n + z ⊙ h``) with the module's own parameters, so checkpoints are unchanged;
-``tests/test_model_encoder.py`` checks outputs and gradients against ``nn.GRU``. On CUDA the encoder
-keeps cuDNN's fused GRU, which this scan does not beat.
+``tests/test_gru_scan.py`` checks outputs and gradients against ``nn.GRU``. Off the CPU the encoder
+keeps ``nn.GRU`` (cuDNN's fused GRU on CUDA), which this scan does not beat.
 """
 
 from __future__ import annotations
@@ -83,6 +83,7 @@ class _GRUScan(torch.autograd.Function):
         d_tanh = x.new_empty(total, hidden)  # 1 − n²
         gi, gh = x.new_empty(n, 3 * hidden), x.new_empty(n, 3 * hidden)
         cand = x.new_empty(n, hidden)  # the candidate state n
+        one = x.new_ones(())
         prev, start = x.new_zeros(n, hidden), 0
         for m in batch_sizes:
             rows = slice(start, start + m)
@@ -92,7 +93,7 @@ class _GRUScan(torch.autograd.Function):
             r_z = torch.add(gi[:m, : 2 * hidden], gh[:m, : 2 * hidden], out=rz[rows]).sigmoid_()
             n_ = torch.addcmul(gi[:m, 2 * hidden :], r_z[:, :hidden], gh[:m, 2 * hidden :], out=cand[:m])
             n_.tanh_()
-            torch.addcmul(_ONE, n_, n_, value=-1.0, out=d_tanh[rows])
+            torch.addcmul(one, n_, n_, value=-1.0, out=d_tanh[rows])
             dg = torch.addcmul(r_z, r_z, r_z, value=-1.0, out=d_gate[rows])  # sigmoid' = s (1 − s)
             dg[:, :hidden].mul_(gh[:m, 2 * hidden :])  # r scales W_hn h + b_hn
             diff = torch.sub(prev, n_, out=gh[:m, :hidden])  # h' = n + z (h − n)
@@ -135,9 +136,6 @@ class _GRUScan(torch.autograd.Function):
                 torch.mm(d_gi[:m], w_ih, out=d_x[rows])
             torch.addmm(gz[:m], d_gh[:m], w_hh, out=dh[:m])
         return d_x, None, d_w_ih, d_b_ih, d_w_hh, d_b_hh
-
-
-_ONE = torch.ones(())
 
 
 def _starts(batch_sizes: list[int]) -> list[int]:

@@ -146,16 +146,28 @@ def sample_traversals(
     start = sample_categorical(start_node_mask.to(prob.dtype), num_samples, generator)  # (B, S)
     offset = (torch.arange(b, device=start.device) * n)[:, None]
     state = torch.where(has_start, start + offset, END).reshape(-1)  # (B*S,) flat
-    steps = state.new_full((horizon, b * num_samples), END)  # time-major, flat node ids
+    walk = _live_walkers if state.device.type == "cpu" else every_walker
+    steps = walk(state, cdf, next_state, horizon, generator)
+    flat = steps.t().reshape(b, num_samples, horizon)
+    return torch.where(flat >= 0, flat - offset[..., None], END)
+
+
+def _live_walkers(
+    state: Tensor, cdf: Tensor, next_state: Tensor, horizon: int, generator: torch.Generator | None
+) -> Tensor:
+    """``(H, W)`` flat node ids of ``W`` walkers from ``state``, stepping only those not yet absorbed by
+    the end state (most end early; the CPU path).
+
+    Every walker still draws its uniform each step, so the draws, and the traversals, are those of
+    :func:`every_walker`, whichever walkers are still going.
+    """
+    steps = state.new_full((horizon, state.shape[0]), END)
     steps[0] = state
-    width = next_state.shape[1]
-    next_flat = next_state.reshape(-1)
-    # only walkers not yet absorbed by the end state are stepped (most of them end early); every walker
-    # still draws its uniform each step, so the draws, and the traversals, do not depend on which are
+    width, next_flat = next_state.shape[1], next_state.reshape(-1)
     alive = (state >= 0).nonzero().squeeze(-1)
     node = state[alive]
     for t in range(1, horizon):
-        u = random_like("uniform", (b * num_samples, 1), cdf, generator)
+        u = random_like("uniform", (state.shape[0], 1), cdf, generator)
         if not len(alive):
             continue
         choice = invert_cdf(cdf.index_select(0, node), u.index_select(0, alive)).squeeze(-1)
@@ -163,8 +175,23 @@ def sample_traversals(
         steps[t].index_copy_(0, alive, node)
         going = (node >= 0).nonzero().squeeze(-1)
         alive, node = alive.index_select(0, going), node.index_select(0, going)
-    flat = steps.t().reshape(b, num_samples, horizon)
-    return torch.where(flat >= 0, flat - offset[..., None], END)
+    return steps
+
+
+def every_walker(
+    state: Tensor, cdf: Tensor, next_state: Tensor, horizon: int, generator: torch.Generator | None
+) -> Tensor:
+    """The same stepping every walker every step, absorbed ones included: no host synchronisation per
+    step (the GPU path), and the reference the CPU path is tested against."""
+    steps = [state]
+    width, next_flat = next_state.shape[1], next_state.reshape(-1)
+    for _ in range(1, horizon):
+        u = random_like("uniform", (state.shape[0], 1), cdf, generator)
+        row = state.clamp_min(0)
+        choice = invert_cdf(cdf.index_select(0, row), u).squeeze(-1)
+        state = torch.where(state >= 0, next_flat.index_select(0, row * width + choice), END)
+        steps.append(state)
+    return torch.stack(steps)
 
 
 def ground_truth_traversals(gt_node_seq: Tensor, num_samples: int, horizon: int) -> Tensor:
