@@ -7,8 +7,10 @@ its backward was the largest single cost of a training step (issue 10). This sca
 
 - steps only the rows still running (sequences sorted longest first, time-major and packed, the
   layout of :class:`torch.nn.utils.rnn.PackedSequence`), so padding costs nothing;
-- keeps per step just the gates it needs and back-propagates through time in one loop, collecting the
-  recurrent weight gradient in a single matrix product at the end.
+- makes each step's input projection itself, so no ``(rows × 3H)`` tensor of projections or of their
+  gradients is ever allocated (on the CPU, fresh pages of that size cost more than the products);
+- keeps per step just the gates and gate derivatives the backward needs, and back-propagates through
+  time in one loop, accumulating the weight gradients step by step.
 
 The arithmetic is ``nn.GRU``'s (PyTorch's gate order r, z, n; ``n = tanh(W_in x + b_in + r ⊙ (W_hn h +
 b_hn))``, ``h' = (1 − z) ⊙ n + z ⊙ h``) with the module's own parameters, so checkpoints are unchanged;
