@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from predzoo.leaderboard.convergence import read_convergence, sweep_time
+from predzoo.leaderboard.convergence import read_convergence, relative_spread, sweep_time
 
 
 def write_log(run_dir, values, stages=None):
@@ -99,3 +99,8 @@ def test_a_killed_attempt_is_closed_at_its_last_training_write(tmp_path):
     status = {"state": "running", "started": 100.0, "spans": [[0.0, 50.0]]}
     assert killed_attempt_closed(run, status) == [[0.0, 50.0], [100.0, 500.0]]
     assert killed_attempt_closed(run, {**status, "state": "interrupted"}) == [[0.0, 50.0]]
+
+
+def test_relative_spread_of_the_seeds_best_values():
+    assert relative_spread([1.2, 1.3, 1.25]) == pytest.approx(0.1 / 1.25)
+    assert relative_spread([1.2]) is None and relative_spread([]) is None

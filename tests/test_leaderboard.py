@@ -276,6 +276,7 @@ def test_the_report_shows_convergence_curves_wall_time_and_the_command(full, tmp
         row = rows[name.replace("-", " + ", 1)]
         assert row["selected epoch"] == f"{curve.index(min(curve)) + 1}/{len(curve)}"
         assert float(row["best validation minADE_10 (mean)"]) == pytest.approx(min(curve), abs=5e-4)
+        assert row["spread between seeds"] == "–"  # one seed a combination here
         status = json.loads((run_dir / "status.json").read_text())
         (span,) = status["spans"]  # the worker keeps every attempt's span
         assert span[0] == status["started"] and span[1] >= status["finished"] - 1

@@ -79,6 +79,15 @@ def read_convergence(run_dir: str | Path, metric: str = f"val_{SELECT_METRIC}") 
     return Convergence(curve, start if start else None, best_epoch, best, gain)
 
 
+def relative_spread(values: Sequence[float]) -> float | None:
+    """``(max − min) / mean`` of the seeds' best values: how far apart seeds land, the yardstick for a
+    curve's remaining gain (``None`` for fewer than two values or a non-positive mean)."""
+    if len(values) < 2:
+        return None
+    mean = sum(values) / len(values)
+    return (max(values) - min(values)) / mean if mean > 0 else None
+
+
 @dataclass(frozen=True)
 class SweepTime:
     """How long a sweep took on the clock."""

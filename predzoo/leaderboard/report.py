@@ -37,7 +37,7 @@ from predzoo.data.cache import NUSCENES
 from predzoo.errors import PredzooError
 from predzoo.evaluation.metrics import summarize
 from predzoo.evaluation.per_target import PER_TARGET, load_per_target
-from predzoo.leaderboard.convergence import FLAT, LAST_SHARE, read_convergence, sweep_time
+from predzoo.leaderboard.convergence import FLAT, LAST_SHARE, read_convergence, relative_spread, sweep_time
 from predzoo.leaderboard.findings import Finding, compare, findings
 from predzoo.leaderboard.plan import FULL_MODEL, HIGHER_IS_BETTER, Plan, Row, Table
 from predzoo.leaderboard.runner import (
@@ -492,12 +492,13 @@ def convergence_section(
         "",
         f"Per model: the epoch (of all its epochs) at which each seed's checkpoint was selected, by the "
         f"lowest validation {metric} on the model-selection split; that best {metric}, averaged over the "
-        f"seeds; and how much it still improved over the last {LAST_SHARE:.0%} of the epochs, relative "
-        f"to it (the largest over the seeds; a curve had flattened below {FLAT:.0%}).",
+        f"seeds; how much it still improved over the last {LAST_SHARE:.0%} of the epochs, relative "
+        f"to it (the largest over the seeds; a curve had flattened below {FLAT:.0%}); and, to weigh that "
+        "gain against, how far apart the seeds' best values are (max − min, relative to the mean).",
         "",
         f"| Model | selected epoch | best validation {metric} (mean) | gain in the last "
-        f"{LAST_SHARE:.0%} | flattened |",
-        "|:---|:---|---:|---:|:---|",
+        f"{LAST_SHARE:.0%} | flattened | spread between seeds |",
+        "|:---|:---|---:|---:|:---|---:|",
     ]
     for (enc, dec), runs in per_combo.items():
         convs = [c for _, c in runs]
@@ -506,7 +507,9 @@ def convergence_section(
         epochs = ", ".join(f"{c.best_epoch + 1}/{len(c.curve)}" for c in convs)
         gain = f"{max(gains):.1%}" if gains else "–"
         flat = f"{sum(c.flat for c in convs)}/{len(gains)}" if gains else "–"
-        lines.append(f"| {enc} + {dec} | {epochs} | {_fmt(best)} | {gain} | {flat} |")
+        apart = relative_spread([c.best for c in convs])
+        spread = "–" if apart is None else f"{apart:.1%}"
+        lines.append(f"| {enc} + {dec} | {epochs} | {_fmt(best)} | {gain} | {flat} | {spread} |")
     lines.append("")
     if not plots:
         return lines
