@@ -93,8 +93,7 @@ def test_evaluate_equals_compute_metrics_on_the_submission(dataset, tmp_path, ca
     capsys.readouterr()
     ev = ["evaluate", "--run", str(run), "--cache", str(cache), "--dataroot", str(root), "--json"]
     assert main(ev) == 0
-    out = capsys.readouterr().out
-    ours = json.loads(out[out.index("{") : out.rindex("}") + 1])
+    ours = json.loads(capsys.readouterr().out)  # stdout is the JSON alone: progress goes to stderr
     assert main(["submit", "--run", str(run), "--cache", str(cache), "--out", str(sub)]) == 0
     raw = json.loads(sub.read_text())
 

@@ -58,15 +58,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     synth.set_defaults(func=run_synth)
 
 
+#: progress goes to stderr, so that a command's output (``--json``, a table piped on) stays clean
+progress_console = Console(stderr=True)
+
+
 def progress_bar() -> Progress:
-    """The rich progress bar every long predzoo job shows."""
+    """The rich progress bar every long predzoo job shows (on stderr)."""
     return Progress(
         TextColumn("[bold]{task.description}"),
         BarColumn(),
         MofNCompleteColumn(),
         TimeElapsedColumn(),
         TimeRemainingColumn(),
-        console=console,
+        console=progress_console,
         transient=False,
     )
 
