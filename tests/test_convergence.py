@@ -89,7 +89,7 @@ def test_a_killed_attempt_is_closed_at_its_last_training_write(tmp_path):
     time training wrote its log or checkpoints (not at files the runner rewrites on relaunch)."""
     import os
 
-    from predzoo.leaderboard.worker import killed_attempt_closed
+    from predzoo.leaderboard.worker import killed_attempt
 
     run = tmp_path / "r"
     run.mkdir()
@@ -97,8 +97,8 @@ def test_a_killed_attempt_is_closed_at_its_last_training_write(tmp_path):
     os.utime(run / "log.jsonl", (500.0, 500.0))
     (run / "spec.json").write_text("{}")  # rewritten at relaunch: now
     status = {"state": "running", "started": 100.0, "spans": [[0.0, 50.0]]}
-    assert killed_attempt_closed(run, status) == [[0.0, 50.0], [100.0, 500.0]]
-    assert killed_attempt_closed(run, {**status, "state": "interrupted"}) == [[0.0, 50.0]]
+    assert killed_attempt(run, status) == [100.0, 500.0]
+    assert killed_attempt(run, {**status, "state": "interrupted"}) is None
 
 
 def test_relative_spread_of_the_seeds_best_values():

@@ -78,21 +78,18 @@ def write_json(path: Path, data: dict[str, Any]) -> None:
 TRAINING_OUTPUTS = ("log.jsonl", "last.pt", "best.pt")
 
 
-def killed_attempt_closed(run_dir: Path, status: dict[str, Any]) -> list[list[float]]:
-    """The run's worker time spans, ``[start, end]`` per attempt, with that of an attempt that was killed
-    without a word (state still ``running``: SIGKILL, a lost machine) closed at the last time training
-    wrote its log or checkpoints.
+def killed_attempt(run_dir: Path, status: dict[str, Any]) -> list[float] | None:
+    """``[start, end]`` of an attempt that was killed without a word (state still ``running``: SIGKILL,
+    a lost machine), closed at the last time training wrote its log or checkpoints; ``None`` otherwise.
 
     Only called under the run's lock, so a ``running`` state is never a live process's.
     """
-    spans = [list(map(float, s)) for s in status.get("spans") or []]
     start = status.get("started")
-    if status.get("state") == "running" and isinstance(start, int | float):
-        written = [p.stat().st_mtime for p in map(run_dir.joinpath, TRAINING_OUTPUTS) if p.is_file()]
-        end = max(written, default=start)
-        if end > start:
-            spans.append([float(start), end])
-    return spans
+    if status.get("state") != "running" or not isinstance(start, int | float):
+        return None
+    written = [p.stat().st_mtime for p in map(run_dir.joinpath, TRAINING_OUTPUTS) if p.is_file()]
+    end = max(written, default=start)
+    return [float(start), end] if end > start else None
 
 
 def update_status(run_dir: Path, **fields: Any) -> dict[str, Any]:
@@ -206,8 +203,11 @@ def run_spec(spec_path: Path) -> int:
             return 3
         before = read_json(run_dir / STATUS) or {}
         attempts, wall = int(before.get("attempts", 0)) + 1, float(before.get("wall_s") or 0.0)
-        spans = killed_attempt_closed(run_dir, before)
-        wall += sum(b - a for a, b in spans[len(before.get("spans") or []) :])
+        spans = [list(map(float, s)) for s in before.get("spans") or []]  # every attempt's [start, end]
+        killed = killed_attempt(run_dir, before)
+        if killed is not None:
+            spans.append(killed)
+            wall += killed[1] - killed[0]
         started = time.time()
         update_status(
             run_dir,
