@@ -327,6 +327,9 @@ def test_a_failing_combination_is_reported_with_its_error_and_the_others_finish(
     report = (out / "leaderboard.md").read_text()
     failed = report.split("## Failed runs")[1].split("##")[0]
     assert f"`gat2-broken-seed0`: {broken.error}" in failed and "`gat2-nosuch-seed0`" in failed
+    runs_table = report.split("## Runs")[1]
+    assert f"| `runs/{broken.folder}` |" in runs_table, "folders relative to the report, so a copy reads"
+    assert str(out) not in runs_table
     for rec in records:
         if rec.state == "done":
             assert rec.digest and rec.wall_s and rec.wall_s > 0 and rec.metrics and rec.attempts == 1

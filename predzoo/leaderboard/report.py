@@ -459,7 +459,7 @@ def write_report(
         "|:---|:---|---:|---:|:---|:---|",
     ]
     for r in records:
-        folder = f"`{r.run_dir}`" if r.run_dir else "–"
+        folder = f"`{_shown(r.run_dir, out)}`" if r.run_dir else "–"
         parts.append(
             f"| {r.name} | {r.state}{' (earlier)' if r.reused else ''} | {_seconds(r.wall_s)} | {r.attempts} "
             f"| {r.digest or '–'} | {folder} |"
@@ -469,6 +469,15 @@ def write_report(
     write_runs_json(out / RUNS_JSON, plan, list(records), list(shards), commands)
     written[RUNS_JSON] = out / RUNS_JSON
     return written
+
+
+def _shown(path: str, out: Path) -> str:
+    """``path`` relative to the report's folder where it lies inside it (so a copied report's folder
+    names still make sense), else as it is."""
+    try:
+        return str(Path(path).resolve().relative_to(Path(out).resolve()))
+    except ValueError:
+        return str(path)
 
 
 def convergence_section(
