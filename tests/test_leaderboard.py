@@ -47,6 +47,7 @@ from predzoo.leaderboard.plan import (
 )
 from predzoo.leaderboard.view import LeaderboardView
 from predzoo.leaderboard_rows import LeaderboardRow
+from predzoo.machine import describe
 from predzoo.registry import load_presets
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -256,16 +257,21 @@ def test_the_report_shows_convergence_curves_wall_time_and_the_command(full, tmp
     plan, records, _, _ = full
     out = tmp_path / "again"
     command = "predzoo leaderboard --budget tiny --out again"
-    written = write_report(plan, records, out, commands=[command])
+    machine = describe()
+    written = write_report(plan, records, out, commands=[command], machines=[machine])
     text = (out / "leaderboard.md").read_text()
-    assert f"- command: `{command}`" in text
-    assert json.loads((out / "runs.json").read_text())["commands"] == [command]
+    assert f"- command: `{command}`" in text and f"- machine: {machine}\n" in text
+    stored = json.loads((out / "runs.json").read_text())
+    assert stored["commands"] == [command] and stored["machines"] == [machine]
     assert re.search(r"^- wall time: \d+:\d\d with at least one run training", text, re.M)
     # a second sitting's command is listed after the first's; a repeated one once
     text = (
-        write_report(plan, records, out, commands=[command, "predzoo leaderboard --more"])["leaderboard.md"]
+        write_report(
+            plan, records, out, commands=[command, "predzoo leaderboard --more"], machines=["a bigger one"]
+        )["leaderboard.md"]
     ).read_text()
     assert f"- commands:\n  - `{command}`\n  - `predzoo leaderboard --more`\n" in text
+    assert f"- machines:\n  - {machine}\n  - a bigger one\n" in text
     section = text.split("## Training: did every run converge?")[1].split("\n## ")[0]
     rows = {r["Model"]: r for r in md_rows_of(section)}
     assert set(rows) == {"suc + pgp", "gat2 + pgp", "gat2 + lv_only"}  # the finished combinations
@@ -284,6 +290,26 @@ def test_the_report_shows_convergence_curves_wall_time_and_the_command(full, tmp
     assert (out / "plots" / "curves" / "gat2-pgp-seed0.png").is_file()
     assert (out / "plots" / "curves" / "gat2-lv_only-seed0.png").is_file()
     assert "## What SUMO-town can and cannot show" not in text  # the fixture dataroot is not SUMO-town
+
+
+def test_the_machines_of_a_sweep_are_where_its_runs_trained(tmp_path):
+    """This machine for a sitting, the cluster for Ray, the shards' machines (not the merger) for --merge."""
+    import argparse
+
+    from predzoo.commands.leaderboard import _machines
+
+    here = describe()
+    assert re.fullmatch(r".+, \d+ CPUs( \(.+\))?, \d+\.\d GiB memory, .+", here)
+    args = argparse.Namespace(merge=None, executor="process", ray_address=None)
+    assert _machines(args) == [here]
+    args.executor, args.ray_address = "ray", "10.0.0.1:6379"
+    assert _machines(args) == [f"the Ray cluster at 10.0.0.1:6379; driver: {here}"]
+    shard = tmp_path / "shard"
+    shard.mkdir()
+    (shard / "runs.json").write_text(json.dumps({"machines": ["node 7"], "commands": []}))
+    assert _machines(argparse.Namespace(merge=[shard, tmp_path / "missing"], executor="process")) == [
+        "node 7"
+    ]
 
 
 def test_the_forkserver_preloads_every_predzoo_module_a_run_imports(full, tmp_path):

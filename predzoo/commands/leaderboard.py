@@ -165,11 +165,25 @@ def _source(args: argparse.Namespace) -> tuple[Any, str | None]:
 
 def _commands(args: argparse.Namespace) -> list[str]:
     """This command line, and for ``--merge`` first those of the shards it joins (from their runs.json)."""
-    from predzoo.leaderboard.runner import RUNS_JSON, recorded_commands
+    from predzoo.leaderboard.runner import RUNS_JSON, recorded
 
-    shards = [c for d in args.merge or [] for c in recorded_commands(Path(d) / RUNS_JSON)]
+    shards = [c for d in args.merge or [] for c in recorded(Path(d) / RUNS_JSON, "commands")]
     mine = getattr(args, "command_line", None)
     return [*shards, *([mine] if mine else [])]
+
+
+def _machines(args: argparse.Namespace) -> list[str]:
+    """Where the runs trained: the shards' machines for ``--merge`` (merging trains nothing), else this
+    machine, or for Ray the cluster with this machine as its driver."""
+    from predzoo.leaderboard.runner import RUNS_JSON, recorded
+    from predzoo.machine import describe
+
+    if args.merge:
+        return [m for d in args.merge for m in recorded(Path(d) / RUNS_JSON, "machines")]
+    if getattr(args, "executor", "process") == "ray":
+        where = f"the Ray cluster at {args.ray_address}" if args.ray_address else "a local Ray cluster"
+        return [f"{where}; driver: {describe()}"]
+    return [describe()]
 
 
 def _summary(out: Path, records: list[Any], written: dict[str, Path]) -> int:
@@ -204,7 +218,9 @@ def leaderboard_command(args: argparse.Namespace) -> int:
 
     if args.merge:
         plan, records, shards = merge(args.merge)
-        written = write_report(plan, records, args.out, shards, commands=_commands(args))
+        written = write_report(
+            plan, records, args.out, shards, commands=_commands(args), machines=_machines(args)
+        )
         return _summary(args.out, records, written)
 
     check_training_args(args)
@@ -271,5 +287,12 @@ def leaderboard_command(args: argparse.Namespace) -> int:
         with view:
             runner.run()
     finally:
-        written = write_report(plan, runner.records, args.out, [args.shard], commands=_commands(args))
+        written = write_report(
+            plan,
+            runner.records,
+            args.out,
+            [args.shard],
+            commands=_commands(args),
+            machines=_machines(args),
+        )
     return _summary(args.out, runner.records, written)

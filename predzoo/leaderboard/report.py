@@ -50,7 +50,7 @@ from predzoo.leaderboard.runner import (
     RUNS_JSON,
     TRAINING,
     RunRecord,
-    recorded_commands,
+    recorded,
     write_runs_json,
 )
 from predzoo.leaderboard.stats import HOLDS, INCONCLUSIVE, MIN_SEEDS, PerTarget, t_interval, verdict
@@ -334,14 +334,17 @@ def write_report(
     shards: Sequence[str] = ("1/1",),
     plots: bool = True,
     commands: Sequence[str] = (),
+    machines: Sequence[str] = (),
 ) -> dict[str, Path]:
     """Write every output file (see the module docstring); returns them by name.
 
     :param commands: the command lines that worked on this sweep now; the report lists them after those
         ``runs.json`` already records (earlier sittings, or the shards of a ``--merge``).
+    :param machines: where this sitting's runs trained (:func:`predzoo.machine.describe`), likewise.
     """
     out = Path(out)
-    commands = list(dict.fromkeys([*recorded_commands(out / RUNS_JSON), *commands]))
+    commands = list(dict.fromkeys([*recorded(out / RUNS_JSON, "commands"), *commands]))
+    machines = list(dict.fromkeys([*recorded(out / RUNS_JSON, "machines"), *machines]))
     (out / "tables").mkdir(parents=True, exist_ok=True)
     written: dict[str, Path] = {}
     sections = []
@@ -427,10 +430,11 @@ def write_report(
             f"- wall time: {_seconds(clock.wall_s)} with at least one run training, over every sitting "
             f"of the sweep ({clock.runs} of {len(records)} runs timed)"
         )
-    if len(commands) == 1:
-        parts.append(f"- command: `{commands[0]}`")
-    elif commands:
-        parts += ["- commands:", *(f"  - `{c}`" for c in commands)]
+    for name, items, shown in (("command", commands, "`{}`"), ("machine", machines, "{}")):
+        if len(items) == 1:
+            parts.append(f"- {name}: {shown.format(items[0])}")
+        elif items:
+            parts += [f"- {name}s:", *(f"  - {shown.format(c)}" for c in items)]
     parts += [
         "",
         f"Cells: mean ± the half-width of the 95 % t-interval over the finished seeds, [the paper's value]; "
@@ -466,7 +470,7 @@ def write_report(
         )
     (out / "leaderboard.md").write_text("\n".join(parts) + "\n")
     written["leaderboard.md"] = out / "leaderboard.md"
-    write_runs_json(out / RUNS_JSON, plan, list(records), list(shards), commands)
+    write_runs_json(out / RUNS_JSON, plan, list(records), list(shards), commands, machines)
     written[RUNS_JSON] = out / RUNS_JSON
     return written
 

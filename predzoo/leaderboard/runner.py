@@ -120,30 +120,32 @@ def write_runs_json(
     records: list[RunRecord],
     shards: list[str] | None = None,
     commands: Sequence[str] | None = None,
+    machines: Sequence[str] | None = None,
 ) -> None:
-    """Write ``runs.json``: the plan, every record, the shards and the command lines that worked on this
-    output (``commands``; ``None`` keeps those the file already lists)."""
-    if commands is None:
-        commands = recorded_commands(path)
+    """Write ``runs.json``: the plan, every record, the shards, the command lines that worked on this
+    output and the machines they ran on (``commands``, ``machines``; ``None`` keeps those the file
+    already lists)."""
     write_json(
         path,
         {
             "predzoo_version": __version__,
             "shards": shards or ["1/1"],
-            "commands": list(commands),
+            "commands": list(recorded(path, "commands") if commands is None else commands),
+            "machines": list(recorded(path, "machines") if machines is None else machines),
             "plan": plan.to_json(),
             "runs": [r.to_json() for r in records],
         },
     )
 
 
-def recorded_commands(path: Path) -> list[str]:
-    """The command lines a ``runs.json`` lists (none when it is missing, unreadable or older)."""
+def recorded(path: Path, key: str) -> list[str]:
+    """The strings a ``runs.json`` lists under ``key`` (``commands``, ``machines``); none when the file
+    is missing, unreadable or older than the key."""
     try:
-        commands = json.loads(Path(path).read_text()).get("commands", [])
+        items = json.loads(Path(path).read_text()).get(key, [])
     except (OSError, ValueError, AttributeError):
         return []
-    return [c for c in commands if isinstance(c, str)] if isinstance(commands, list) else []
+    return [c for c in items if isinstance(c, str)] if isinstance(items, list) else []
 
 
 def prepare_caches(
