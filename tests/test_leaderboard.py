@@ -437,6 +437,7 @@ def test_findings_holds_contradicted_inconclusive_and_not_measured():
     renamed = {("gat2", "trav"): dict(OffRoadRate=0.01), ("gat2", "mtp"): dict(OffRoadRate=0.02)}
     offroad = judge(renamed, {"trav": "traversal_only"})["offroad"]
     assert offroad.status == HOLDS and "gat2+trav" in offroad.detail
+    assert offroad.detail.endswith("judged without pgp, lv_only, goals_lv (not measured)")
 
 
 def test_shards_merge_to_the_unsharded_tables(full, tmp_path, data, registry, caches):

@@ -3,6 +3,9 @@
 
 from __future__ import annotations
 
+import json
+import math
+
 import numpy as np
 import pytest
 
@@ -21,11 +24,13 @@ from predzoo.leaderboard.stats import (
 
 
 def test_t_quantile_and_interval():
-    assert t_quantile(2) == pytest.approx(4.3027)
-    assert t_quantile(25) == pytest.approx(2.0595, abs=2e-3)  # table: 2.0595
+    assert t_quantile(2) == pytest.approx(4.3027, abs=1e-4)
+    assert t_quantile(25) == pytest.approx(2.0595, abs=1e-4)  # printed tables' values
+    # fractional Welch–Satterthwaite degrees of freedom, as two seeds a row give (not interpolated)
+    assert t_quantile(1.5) == pytest.approx(6.0167, abs=1e-3)
     assert t_quantile(10_000) == pytest.approx(1.9602, abs=1e-3)
     mean, half, n = t_interval([1.0, 2.0, 3.0])
-    assert (mean, n) == (2.0, 3) and half == pytest.approx(4.3027 * 1.0 / np.sqrt(3))
+    assert (mean, n) == (2.0, 3) and half == pytest.approx(4.30265 * 1.0 / np.sqrt(3), rel=1e-5)
     assert np.isnan(t_interval([5.0])[1])
     # coverage: 95 % of intervals from 3 normal seeds contain the true mean
     rng = np.random.default_rng(1)
@@ -46,7 +51,7 @@ def synthetic(rng, seeds, delta, *, targets=300, seed_sd=0.0, target_sd=1.0, noi
     return a, b
 
 
-def test_bootstrap_finds_a_known_difference_and_no_difference():
+def test_the_paired_interval_finds_a_known_difference_and_no_difference():
     rng = np.random.default_rng(0)
     a, b = synthetic(rng, 3, 0.1)
     d = paired_interval(b, a)
@@ -119,3 +124,11 @@ def test_per_target_file_round_trip(tmp_path):
     assert tokens.tolist() == ["x", "y"] and values["minADE_10"].dtype == np.float32
     assert values["minADE_10"].tolist() == [1.5, 2.5]
     assert load_per_target(tmp_path / "missing.npz") is None
+
+
+def test_an_interval_with_nothing_to_measure_it_by_is_null_in_json():
+    """One seed and one target a side: no spread at all, so no interval; JSON gets null, not Infinity."""
+    d = paired_interval(np.array([[1.0]]), np.array([[0.5]]))
+    assert d.estimate == 0.5 and math.isinf(d.high)
+    assert d.bounds() == [0.5, None, None]
+    assert json.loads(json.dumps(d.bounds(), allow_nan=False)) == [0.5, None, None]

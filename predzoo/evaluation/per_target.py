@@ -1,7 +1,7 @@
 """Per-target metric values of a scored run, kept beside ``metrics.json`` for paired comparisons.
 
 A table cell is a mean over thousands of targets, and two rows differ by less than the spread between
-targets; comparing them on the *same* targets (the leaderboard's paired bootstrap) needs each target's
+targets; comparing them on the *same* targets (the leaderboard's paired intervals) needs each target's
 value, not just the mean. One compressed ``.npz`` per run: ``tokens`` (the ``instance_sample`` tokens)
 and one float32 array per metric in the same order, about 60 bytes a target.
 """

@@ -16,7 +16,7 @@ Decoders are recognised by their plugin (``pgp``, ``traversal_only``, ``lv_only`
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -55,8 +55,9 @@ class Finding:
     detail: str
     #: the means it rests on, by combination label
     values: dict[str, float] = field(default_factory=dict)
-    #: each comparison it rests on: "A − B" → [estimate, low, high] of the difference (95 % interval)
-    intervals: dict[str, list[float]] = field(default_factory=dict)
+    #: each comparison it rests on: "A − B" → [estimate, low, high] of the difference (95 % interval;
+    #: ``None`` where not finite)
+    intervals: dict[str, list[float | None]] = field(default_factory=dict)
 
 
 def _label(c: Combo) -> str:
@@ -108,7 +109,7 @@ class _Numbers:
             v = verdict(d, expected)
             verdicts.append(v)
             key = f"{_label(a)} − {_label(b)}"
-            intervals[key] = [d.estimate, d.low, d.high]
+            intervals[key] = d.bounds()
             seeds = f"{d.seeds[0]} vs {d.seeds[1]} seeds" + (
                 f", {d.targets} paired targets" if d.targets else ", seed means"
             )
@@ -153,7 +154,14 @@ def findings(
             )
         )
     else:
-        out.append(n.claim("offroad", claim, metric, [(t, o) for t in trav for o in other], expected=-1))
+        found = n.claim("offroad", claim, metric, [(t, o) for t in trav for o in other], expected=-1)
+        measured = {n.plugins.get(c[1], c[1]) for c in trav + other}
+        missing = [p for p in (*TRAVERSAL_DECODERS, *OTHER_DECODERS) if p not in measured]
+        if missing:  # judged on part of Table 3: say so next to the verdict
+            found = replace(
+                found, detail=f"{found.detail}; judged without {', '.join(missing)} (not measured)"
+            )
+        out.append(found)
 
     # 2. Table 4: sampled traversals spread the modes over more lanes than the latent variable alone.
     # 3. Table 5: the latent variable adds longitudinal (speed) diversity to the traversals.

@@ -267,10 +267,11 @@ def comparisons(
             p_row, p_full = r.row.paper.get(m), full.row.paper.get(m)
             paper = None if p_row is None or p_full is None else p_row - p_full
             expected = 0 if not paper else (1 if paper > 0 else -1)
+            estimate, low, high = d.bounds()
             cells[m] = {
-                "estimate": d.estimate,
-                "low": d.low,
-                "high": d.high,
+                "estimate": estimate,
+                "low": low,
+                "high": high,
                 "seeds": list(d.seeds),
                 "targets": d.targets,
                 "paper": paper,
@@ -289,10 +290,14 @@ def comparison_markdown(table: Table, comps: Sequence[dict[str, Any]]) -> str:
         cells = [c["label"]]
         for m in table.metrics:
             x = c["metrics"].get(m)
-            if x is None:
+            if x is None or x["estimate"] is None:
                 cells.append("–")
                 continue
-            cell = f"{x['estimate']:+.{DIGITS}f} [{x['low']:+.{DIGITS}f}, {x['high']:+.{DIGITS}f}]"
+            cell = f"{x['estimate']:+.{DIGITS}f} " + (
+                "[no interval]"
+                if x["low"] is None or x["high"] is None
+                else f"[{x['low']:+.{DIGITS}f}, {x['high']:+.{DIGITS}f}]"
+            )
             if x["verdict"]:
                 cell += f" {MARKS[x['verdict']]} ({x['paper']:+.2f})"
             cells.append(cell)

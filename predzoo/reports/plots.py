@@ -335,14 +335,15 @@ def plot_metrics_bars(
 
 @_default_style
 def plot_differences(
-    diffs: Mapping[str, Mapping[str, tuple[float, float, float, float | None]]],
+    diffs: Mapping[str, Mapping[str, tuple[float | None, float | None, float | None, float | None]]],
     columns: Sequence[str],
     path: str | Path,
     title: str | None = None,
 ) -> Path:
     """One panel per metric: each row's difference from a reference, its interval, the paper's as an x.
 
-    :param diffs: row label → metric → (estimate, low, high, the paper's difference or ``None``).
+    :param diffs: row label → metric → (estimate, low, high, the paper's difference or ``None``); a
+        difference without an interval (``None`` bounds) is left out.
     """
     rows = list(diffs)
     cols = min(4, max(1, len(columns)))
@@ -354,7 +355,7 @@ def plot_differences(
     for ax, key in zip(axes.flat, columns, strict=False):
         for yi, row in zip(y, rows, strict=True):
             d = diffs[row].get(key)
-            if d is None:
+            if d is None or None in d[:3]:  # not measured, or no interval (nothing to measure it by)
                 continue
             est, lo, hi, paper = d
             decided = lo > 0 or hi < 0
