@@ -21,7 +21,7 @@ from rich.table import Table
 from predzoo.commands.checks import check_dataroot_folder, check_model, check_training_args
 from predzoo.commands.data import progress_bar, synth_progress
 from predzoo.errors import PredzooError
-from predzoo.training.budgets import BUDGETS, budget
+from predzoo.training.budgets import BUDGETS, RUN_DEFAULT, budget
 from predzoo.training.config import RECIPES, RunConfig
 
 #: wide enough for the metrics table when output goes to a file or a CI log
@@ -41,7 +41,11 @@ TABLE_METRICS = (
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--encoder", default="gat2", help="encoder preset of registry.toml (default gat2)")
     p.add_argument("--decoder", default="pgp", help="decoder preset of registry.toml (default pgp)")
-    p.add_argument("--budget", default="quick", help=f"training budget: {', '.join(BUDGETS)} (default quick)")
+    p.add_argument(
+        "--budget",
+        default=RUN_DEFAULT,
+        help=f"training budget: {', '.join(BUDGETS)} (default {RUN_DEFAULT}; quick for a first look in minutes)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--pretrain-epochs", type=int, default=None)
     p.add_argument("--finetune-epochs", type=int, default=None)

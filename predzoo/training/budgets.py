@@ -1,7 +1,10 @@
 """Named training budgets: how long a run trains, chosen to fit the machine and the data.
 
-``quick`` fits the README's first run on 2 CPU cores (SUMO-town quick, a few minutes of training);
-``standard`` is the budget of the committed leaderboard tables (``--budget standard``), chosen from learning curves (its validation minADE_10 flattens);
+``tiny`` is a smoke test; ``quick`` a first look in a few minutes on 2 CPU cores, not converged;
+``standard`` (:data:`RUN_DEFAULT`, what ``predzoo run`` trains unless told otherwise) is chosen from
+learning curves on SUMO-town quick, where its validation minADE_10 flattens, and is the budget of the
+committed leaderboard tables; with it, PGP's modes go off the road less often than a constant-velocity
+baseline's, which ``quick`` does not reach (``benchmarks/RESULTS.md``, issue 9);
 ``full`` is for SUMO-town full on a workstation; ``paper`` is exactly the paper's schedule, for real
 nuScenes on a GPU (appendix A.5-A.6: Adam at 1e-4, batch 32, 100 pre-training + 100 fine-tuning epochs,
 200 trajectory samples in training; 1000 at evaluation, as the reference).
@@ -62,6 +65,9 @@ BUDGETS: dict[str, dict[str, Any]] = {
     },
 }
 
+
+#: the budget of ``predzoo run`` and ``predzoo train`` without ``--budget``: the first converged one
+RUN_DEFAULT = "standard"
 
 #: seeds per combination that ``predzoo leaderboard`` trains by default under a budget (else 1)
 DEFAULT_SEEDS: dict[str, int] = {"standard": 3}
