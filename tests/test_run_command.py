@@ -82,7 +82,7 @@ def test_debug_shows_the_traceback(tmp_path, monkeypatch):
 
 
 def test_run_trains_the_standard_budget_by_default_the_leaderboards_gat2_pgp(tmp_path):
-    """Issue 9: the main job's default is the converged budget, and exactly the configuration the
+    """The main job's default is the converged budget, and exactly the configuration the
     committed leaderboard trains for gat2 + pgp (so the README may quote the leaderboard's seeds for it)."""
     from predzoo.checkpoints import with_cache_horizon
     from predzoo.cli import build_parser

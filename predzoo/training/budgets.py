@@ -3,8 +3,8 @@
 ``tiny`` is a smoke test; ``quick`` a first look in a few minutes on 2 CPU cores, not converged;
 ``standard`` (:data:`RUN_DEFAULT`, what ``predzoo run`` trains unless told otherwise) is chosen from
 learning curves on SUMO-town quick, where its validation minADE_10 flattens, and is the budget of the
-committed leaderboard tables; with it, PGP's modes go off the road less often than a constant-velocity
-baseline's, which ``quick`` does not reach (``benchmarks/RESULTS.md``, issue 9);
+committed leaderboard tables (gat2 + pgp: minADE_10 1.43–1.47 over three seeds against 1.69 with
+``quick``; ``benchmarks/RESULTS.md``);
 ``full`` is for SUMO-town full on a workstation; ``paper`` is exactly the paper's schedule, for real
 nuScenes on a GPU (appendix A.5-A.6: Adam at 1e-4, batch 32, 100 pre-training + 100 fine-tuning epochs,
 200 trajectory samples in training; 1000 at evaluation, as the reference).
