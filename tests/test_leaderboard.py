@@ -751,3 +751,21 @@ def test_a_run_finished_before_a_field_existed_counts_as_finished(tmp_path):
     assert finished(other, tmp_path) is None
     (tmp_path / "metrics.json").write_text(json.dumps({"run": {**old, "bogus": 1}, "metrics": {}}))
     assert finished(run, tmp_path) is None
+
+
+def test_a_silent_worker_death_is_reported_as_such_not_with_an_earlier_attempts_lines(tmp_path):
+    """A worker that dies before it can log leaves only its attempt's header: the error must not quote
+    the header (or an earlier attempt's traceback) as if it were the cause."""
+    from predzoo.leaderboard.runner import _tail
+
+    log = tmp_path / "worker.log"
+    log.write_text(
+        "--- 2026-12-16 22:00:00 attempt of a-pgp-seed0 (forkserver)\n"
+        "Traceback (most recent call last):\nValueError: old\n"
+        "--- 2026-12-16 22:39:05 attempt of a-pgp-seed0 (forkserver)\n"
+    )
+    assert _tail(log).startswith("(nothing: the worker died before it could log")
+    with log.open("a") as fh:
+        fh.write("Traceback (most recent call last):\n  File x\nRuntimeError: new\n")
+    assert _tail(log) == "Traceback (most recent call last): |   File x | RuntimeError: new"
+    assert _tail(tmp_path / "missing.log") == "(no log)"

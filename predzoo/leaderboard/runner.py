@@ -482,8 +482,13 @@ class ForkserverWorker(Worker):
 
 
 def _tail(path: Path, lines: int = 3) -> str:
+    """The last ``lines`` lines the latest attempt logged (after its ``--- … attempt of`` header)."""
     try:
         text = [ln for ln in path.read_text(errors="replace").splitlines() if ln.strip()]
     except OSError:
         return "(no log)"
-    return " | ".join(text[-lines:]) or "(empty log)"
+    headers = [i for i, ln in enumerate(text) if ln.startswith("--- ") and " attempt of " in ln]
+    mine = text[headers[-1] + 1 :] if headers else text
+    if not mine:
+        return "(nothing: the worker died before it could log; the leaderboard's own stderr may say why)"
+    return " | ".join(mine[-lines:])
