@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import platform
+from collections import Counter
 from pathlib import Path
 
 
@@ -42,10 +43,7 @@ def _gpus() -> str:
         return "no GPU"
     if not torch.cuda.is_available():
         return "no GPU"
-    names = [torch.cuda.get_device_name(i) for i in range(torch.cuda.device_count())]
-    counts: dict[str, int] = {}
-    for name in names:
-        counts[name] = counts.get(name, 0) + 1
+    counts = Counter(torch.cuda.get_device_name(i) for i in range(torch.cuda.device_count()))
     return ", ".join(f"{n} × {name}" for name, n in counts.items())
 
 

@@ -167,7 +167,7 @@ def _commands(args: argparse.Namespace) -> list[str]:
     """This command line, and for ``--merge`` first those of the shards it joins (from their runs.json)."""
     from predzoo.leaderboard.runner import RUNS_JSON, recorded
 
-    shards = [c for d in args.merge or [] for c in recorded(Path(d) / RUNS_JSON, "commands")]
+    shards = [c for d in args.merge or [] for c in recorded(Path(d) / RUNS_JSON)["commands"]]
     mine = getattr(args, "command_line", None)
     return [*shards, *([mine] if mine else [])]
 
@@ -179,7 +179,7 @@ def _machines(args: argparse.Namespace) -> list[str]:
     from predzoo.machine import describe
 
     if args.merge:
-        return [m for d in args.merge for m in recorded(Path(d) / RUNS_JSON, "machines")]
+        return [m for d in args.merge for m in recorded(Path(d) / RUNS_JSON)["machines"]]
     if getattr(args, "executor", "process") == "ray":
         where = f"the Ray cluster at {args.ray_address}" if args.ray_address else "a local Ray cluster"
         return [f"{where}; driver: {describe()}"]

@@ -348,8 +348,9 @@ def write_report(
     :param machines: where this sitting's runs trained (:func:`predzoo.machine.describe`), likewise.
     """
     out = Path(out)
-    commands = list(dict.fromkeys([*recorded(out / RUNS_JSON, "commands"), *commands]))
-    machines = list(dict.fromkeys([*recorded(out / RUNS_JSON, "machines"), *machines]))
+    before = recorded(out / RUNS_JSON)
+    commands = list(dict.fromkeys([*before["commands"], *commands]))
+    machines = list(dict.fromkeys([*before["machines"], *machines]))
     (out / "tables").mkdir(parents=True, exist_ok=True)
     written: dict[str, Path] = {}
     sections = []

@@ -31,6 +31,8 @@ from predzoo.leaderboard.worker import LOG, METRICS, SPEC, STATUS, read_json, up
 from predzoo.training.config import RunConfig
 
 RUNS_JSON = "runs.json"
+#: what the header line of each attempt in ``worker.log`` says after its date ("--- DATE attempt of RUN")
+ATTEMPT = " attempt of "
 LAUNCHER_ENV = "PREDZOO_LEADERBOARD_LAUNCHER"
 LAUNCHERS = ("forkserver", "subprocess")
 REGISTRY = "registry.toml"
@@ -125,27 +127,38 @@ def write_runs_json(
     """Write ``runs.json``: the plan, every record, the shards, the command lines that worked on this
     output and the machines they ran on (``commands``, ``machines``; ``None`` keeps those the file
     already lists)."""
+    before = recorded(path)
     write_json(
         path,
         {
             "predzoo_version": __version__,
             "shards": shards or ["1/1"],
-            "commands": list(recorded(path, "commands") if commands is None else commands),
-            "machines": list(recorded(path, "machines") if machines is None else machines),
+            "commands": list(before["commands"] if commands is None else commands),
+            "machines": list(before["machines"] if machines is None else machines),
             "plan": plan.to_json(),
             "runs": [r.to_json() for r in records],
         },
     )
 
 
-def recorded(path: Path, key: str) -> list[str]:
-    """The strings a ``runs.json`` lists under ``key`` (``commands``, ``machines``); none when the file
-    is missing, unreadable or older than the key."""
+#: the lists of strings ``runs.json`` keeps across sittings (and shards)
+RECORDED = ("commands", "machines")
+
+
+def recorded(path: Path) -> dict[str, list[str]]:
+    """The command lines and machines a ``runs.json`` lists (empty lists where the file is missing,
+    unreadable or older than the key), read once."""
     try:
-        items = json.loads(Path(path).read_text()).get(key, [])
-    except (OSError, ValueError, AttributeError):
-        return []
-    return [c for c in items if isinstance(c, str)] if isinstance(items, list) else []
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        data = {}
+    if not isinstance(data, dict):
+        data = {}
+    out = {}
+    for key in RECORDED:
+        items = data.get(key, [])
+        out[key] = [c for c in items if isinstance(c, str)] if isinstance(items, list) else []
+    return out
 
 
 def prepare_caches(
@@ -258,7 +271,7 @@ class Runner:
             "OMP_NUM_THREADS": str(self._threads()),
         }
         with open(run_dir / LOG, "a") as log:
-            log.write(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} attempt of {run.name} ({self.launcher})\n")
+            log.write(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')}{ATTEMPT}{run.name} ({self.launcher})\n")
         if self.executor is not None:
             worker = self.executor.start(run_dir / SPEC, env)
             rec.state = QUEUED  # until the worker's first event: the scheduler may hold it back
@@ -487,7 +500,7 @@ def _tail(path: Path, lines: int = 3) -> str:
         text = [ln for ln in path.read_text(errors="replace").splitlines() if ln.strip()]
     except OSError:
         return "(no log)"
-    headers = [i for i, ln in enumerate(text) if ln.startswith("--- ") and " attempt of " in ln]
+    headers = [i for i, ln in enumerate(text) if ln.startswith("--- ") and ATTEMPT in ln]
     mine = text[headers[-1] + 1 :] if headers else text
     if not mine:
         return "(nothing: the worker died before it could log; the leaderboard's own stderr may say why)"
