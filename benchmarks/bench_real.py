@@ -122,9 +122,14 @@ def measure(
     warmup: int = 2,
     device: str = "cpu",
     seed: int = 0,
+    checkpoint: str | Path | None = None,
 ) -> dict[str, float]:
     """Median milliseconds per component of one training step (``stage`` = ``pretrain``/``finetune``)
     or of inference (``stage`` = ``inference``; adds ``per_sample``).
+
+    Without ``checkpoint`` the model is fresh, whose policy spreads its roll-outs over ~650 distinct
+    traversals per target at S = 1000 (the issue's worst case); a trained gat2 + pgp checkpoint's policy
+    concentrates them on ~40, which is what most of a fine-tuning run sees.
 
     Under torch's deterministic CPU kernels, as ``predzoo.training.trainer.train`` runs (about 5 % faster
     than the default kernels on this batch: the serial ``index_put`` backward beats the atomic one).
@@ -133,18 +138,36 @@ def measure(
 
     with deterministic_kernels(device):
         return _measure(
-            batch, samples=samples, stage=stage, rounds=rounds, warmup=warmup, device=device, seed=seed
+            batch,
+            samples=samples,
+            stage=stage,
+            rounds=rounds,
+            warmup=warmup,
+            device=device,
+            seed=seed,
+            checkpoint=checkpoint,
         )
 
 
 def _measure(
-    batch: Any, *, samples: int, stage: str, rounds: int, warmup: int, device: str, seed: int
+    batch: Any,
+    *,
+    samples: int,
+    stage: str,
+    rounds: int,
+    warmup: int,
+    device: str,
+    seed: int,
+    checkpoint: str | Path | None,
 ) -> dict[str, float]:
     from predzoo.registry import build_predictor
 
     dev = torch.device(device)
     torch.manual_seed(seed)
-    model = build_predictor("gat2", "pgp", train_samples=samples, eval_samples=samples).to(dev)
+    model = build_predictor("gat2", "pgp", train_samples=samples, eval_samples=samples)
+    if checkpoint is not None:
+        model.load_state_dict(torch.load(checkpoint, map_location="cpu", weights_only=False)["model"])
+    model = model.to(dev)
     batch = batch.to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     runs: dict[str, list[float]] = defaultdict(list)
@@ -218,6 +241,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--rounds", type=int, default=7)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--device", default="cpu")
+    parser.add_argument(
+        "--checkpoint",
+        help="a trained gat2 + pgp checkpoint (best.pt / last.pt) to time instead of a fresh model",
+    )
     parser.add_argument("--json", action="store_true")
     parser.add_argument(
         "--compare-reference",
@@ -235,7 +262,12 @@ def main(argv: list[str] | None = None) -> None:
         for s in args.samples if stage != "pretrain" else args.samples[:1]:
             if not args.compare_reference:
                 results[f"{stage} S={s}"] = measure(
-                    batch, samples=s, stage=stage, rounds=args.rounds, device=args.device
+                    batch,
+                    samples=s,
+                    stage=stage,
+                    rounds=args.rounds,
+                    device=args.device,
+                    checkpoint=args.checkpoint,
                 )
                 continue
             runs: dict[str, list[dict[str, float]]] = {"fast": [], "reference": []}
@@ -250,6 +282,7 @@ def main(argv: list[str] | None = None) -> None:
                                 rounds=1,
                                 warmup=int(r == 0),
                                 device=args.device,
+                                checkpoint=args.checkpoint,
                             )
                         )
             for side, rows in runs.items():

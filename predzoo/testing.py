@@ -136,7 +136,4 @@ def reference_along_paths(
 ) -> Tensor:
     """Route attention the straightforward way: per-path copies of the node encodings (+ position
     code), then plain attention; what ``AttentionPool.along_paths`` computes without the copies."""
-    keys = nodes[owner[:, None], paths.clamp_min(0)]
-    if positions is not None:
-        keys = keys + positions[: paths.shape[1]]
-    return pool(query[owner], keys, paths >= 0)
+    return pool.along_paths_gathered(query, nodes, paths, owner, positions)

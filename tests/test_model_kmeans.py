@@ -7,7 +7,7 @@ import pytest
 import torch
 from sklearn.cluster import KMeans
 
-from predzoo.model.kmeans import batched_kmeans, cluster_means
+from predzoo.model.kmeans import _lloyd_every_row, batched_kmeans, cluster_means
 
 
 def test_inertia_agrees_with_scikit_learn():
@@ -62,6 +62,40 @@ def test_cluster_means_carry_gradient_to_members():
         x.grad[0, members], torch.full((int(members.sum()), 2), 1 / float(counts[0, 0]))
     )
     assert (x.grad[0, ~members] == 0).all()
+
+
+def _rows_settling_at_different_iterations(seed: int) -> torch.Tensor:
+    """Rows from easy (well-separated blobs: a fixed point within a few iterations) to hard (one wide
+    cloud: tens of iterations), and one of duplicates that empties clusters and re-seeds them."""
+    g = torch.Generator().manual_seed(seed)
+    rows = []
+    for spread in (0.05, 0.3, 1.0, 3.0, 10.0, 30.0):
+        blobs = torch.randn(10, 6, generator=g) * 5
+        rows.append(
+            blobs[torch.randint(0, 10, (400,), generator=g)] + spread * torch.randn(400, 6, generator=g)
+        )
+    dup = torch.zeros(400, 6)
+    dup[:300] = 1.0
+    dup[300:] = torch.randn(100, 6, generator=g)
+    rows.append(dup)
+    return torch.stack(rows)
+
+
+@pytest.mark.parametrize("weighted", [False, True])
+@pytest.mark.parametrize("iters", [3, 20, 100])
+def test_rows_leaving_at_their_fixed_point_change_nothing(weighted, iters):
+    """The row-by-row early exit gives bit for bit what iterating every row gives, whatever the
+    iteration at which each row settles (issue 10)."""
+    for seed in range(3):
+        x = _rows_settling_at_different_iterations(seed)
+        w = None
+        if weighted:
+            w = (torch.rand(x.shape[:2], generator=torch.Generator().manual_seed(seed)) > 0.3).float()
+        fast = batched_kmeans(x, 10, iters, torch.Generator().manual_seed(seed), w)
+        ref = _lloyd_every_row(x, 10, iters, torch.Generator().manual_seed(seed), w)
+        assert torch.equal(fast.labels, ref.labels)
+        assert torch.equal(fast.centres, ref.centres)
+        assert torch.equal(fast.counts, ref.counts)
 
 
 def test_too_few_points():

@@ -2,10 +2,11 @@
 
 The reference copies each path's node encodings, adds the positional code and runs the plain
 multi-head attention over them: exactly what PGP's aggregator does, and easy to check by eye. The fast
-path (per-node and per-position terms, chunked gather-softmax-sum with its own backward) must give the
-same outputs (1e-5) and the same gradients (1e-4) on random paths, on traversals of the fixture
-dataroot, and on the edge cases: a single-node graph, traversals that stop at the start node, padded
-nodes and positions, and paths with no node at all.
+path (one table row of exp-weighted values per used (owner, node, position), one ``embedding_bag`` sum
+per path) must give the same outputs (1e-5) and the same gradients (1e-4) on random paths, on
+traversals of the fixture dataroot, and on the edge cases: a single-node graph, traversals that stop at
+the start node, padded nodes and positions, paths with no node at all, and scores so far apart that the
+shared exponent underflows.
 """
 
 from __future__ import annotations
@@ -14,7 +15,6 @@ import pytest
 import torch
 from torch import Tensor
 
-import predzoo.model.layers as layers
 from predzoo.data.batch import collate
 from predzoo.model.layers import AttentionPool, sinusoidal_positions
 from predzoo.model.policy import sample_traversals
@@ -56,21 +56,13 @@ def assert_equivalent(
     assert torch.count_nonzero(fast[empty]) == 0  # a path without nodes has no context
 
 
-@pytest.fixture(params=[None, 37], ids=["one-chunk", "many-chunks"])
-def chunking(request, monkeypatch):
-    """Run each case in one chunk and, with a tiny budget, across many chunks of differing widths."""
-    if request.param is not None:
-        monkeypatch.setattr(layers, "_CHUNK_ELEMENTS", request.param * 128)
-    return request.param
-
-
 def _pool(seed: int = 0, key_dim: int = 6) -> AttentionPool:
     torch.manual_seed(seed)
     return AttentionPool(8, key_dim, embed_dim=16, num_heads=4)
 
 
 @pytest.mark.parametrize("with_positions", [True, False])
-def test_random_paths(with_positions, chunking):
+def test_random_paths(with_positions):
     """Random owners and paths, −1 anywhere in a path (not only as a suffix), repeated nodes."""
     g = torch.Generator().manual_seed(0)
     pool = _pool()
@@ -84,7 +76,7 @@ def test_random_paths(with_positions, chunking):
     assert_equivalent(pool, query, nodes, paths, owner, positions)
 
 
-def test_single_node_graph_and_stop_at_start(chunking):
+def test_single_node_graph_and_stop_at_start():
     """A batch element whose graph has one node; traversals that end right at their start node."""
     g = torch.Generator().manual_seed(2)
     pool = _pool(1)
@@ -94,7 +86,7 @@ def test_single_node_graph_and_stop_at_start(chunking):
     assert_equivalent(pool, query, nodes, paths, owner, torch.randn(4, 6, generator=g))
 
 
-def test_padding_nodes_and_positions(chunking):
+def test_padding_nodes_and_positions():
     """Padded node rows (zero encodings, as the encoder leaves them) never visited; −1-padded suffixes;
     a batch element without any path."""
     g = torch.Generator().manual_seed(3)
@@ -115,7 +107,7 @@ def test_no_paths_at_all():
 
 
 @pytest.mark.parametrize("source", ["fixture", "random-scenes"])
-def test_traversals_of_real_batches(source, chunking, fixture_root):
+def test_traversals_of_real_batches(source, fixture_root):
     """PGP's own route attention on its own sampled traversals (as in fine-tuning) and ground truth."""
     if source == "fixture":
         from predzoo.data.fixture import VERSION
@@ -144,3 +136,21 @@ def test_traversals_of_real_batches(source, chunking, fixture_root):
     paths = torch.cat([traversals.reshape(b * s, h), gt], 0)
     owner = torch.cat([torch.arange(b).repeat_interleave(s), torch.arange(b)])
     assert_equivalent(model.decoder.attention, enc.motion, enc.nodes, paths, owner, model.decoder.positions)
+
+
+def test_scores_far_apart_underflow_and_are_recomputed():
+    """One owner's paths whose scores lie ~1000 apart: the path far below its owner's peak has every
+    exp-weight underflow to zero in the shared table, and must still get its exact context."""
+    g = torch.Generator().manual_seed(4)
+    pool = _pool(3)
+    query, nodes = torch.randn(1, 8, generator=g), torch.randn(1, 4, 6, generator=g)
+    with torch.no_grad():  # scores of node 0 ≫ those of nodes 2, 3: q·W_k h differs by ~1000
+        pool.q_proj.weight.zero_()
+        pool.q_proj.bias.fill_(1.0)
+        pool.k_proj.weight.zero_()
+        pool.k_proj.weight[:, 0] = 1.0
+    nodes[0, :, 0] = torch.tensor([500.0, 0.0, -500.0, -490.0])
+    paths = torch.tensor([[0, 1, -1], [2, 3, -1], [3, -1, -1], [1, 2, 3]])
+    owner = torch.zeros(4, dtype=torch.long)
+    assert_equivalent(pool, query, nodes, paths, owner, None)
+    assert torch.isfinite(pool.along_paths(query, nodes, paths, owner)).all()

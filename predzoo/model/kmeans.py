@@ -31,8 +31,17 @@ class KMeansResult:
     centres: Tensor
     #: (B, K) int64 points per cluster (with weights: the summed weight of its points, float).
     counts: Tensor
-    #: (B,) sum of squared distances of the points to their centres.
-    inertia: Tensor
+    #: (B, S, D) the points clustered, and their (B, S) weights (``None``: all 1).
+    points: Tensor
+    weights: Tensor | None = None
+
+    @property
+    def inertia(self) -> Tensor:
+        """(B,) (weighted) sum of squared distances of the points to their centres; computed on demand,
+        as the decoders do not need it."""
+        b, s, d = self.points.shape
+        sq = (self.points - self.centres.gather(1, self.labels[..., None].expand(b, s, d))) ** 2
+        return sq.sum((1, 2)) if self.weights is None else (sq.sum(-1) * self.weights).sum(-1)
 
 
 def _assign(x: Tensor, x_sq: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
@@ -103,6 +112,13 @@ def batched_kmeans(
 ) -> KMeansResult:
     """Cluster each batch element's points into ``k`` groups.
 
+    A row whose assignment stops changing is at a fixed point (the same labels give the same means, which
+    give the same labels), so it leaves the loop and the remaining iterations run on the rows still
+    moving only: the result is that of iterating every row ``iters`` times (:func:`_lloyd_every_row`,
+    the reference ``tests/test_model_kmeans.py`` holds it to), at a fraction of the cost when rows settle
+    at different iterations (issue 10: at S = 1000 a trained PGP's rows settle between iterations 4
+    and 40).
+
     :param x: ``(B, S, D)`` points (detached internally; gradients are for the caller's own means).
     :param k: number of clusters; must not exceed ``S``.
     :param iters: at most this many Lloyd iterations after k-means++ seeding.
@@ -110,34 +126,91 @@ def batched_kmeans(
     :param weights: ``(B, S)`` non-negative point weights (``None``: all 1); see the module docstring.
         A row needs at least ``k`` points of positive weight for ``k`` non-empty clusters.
     """
-    x = x.detach()
-    w = None if weights is None else weights.detach().to(x.dtype)
-    b, s, d = x.shape
-    if k > s:
-        raise ValueError(f"batched_kmeans: k={k} clusters need at least as many points, got {s}")
+    x, w = _checked(x, k, weights)
     centres = kmeans_plusplus(x, k, generator, w)
-    rows = torch.arange(b, device=x.device)
+    b = x.shape[0]
     x_sq = (x * x).sum(-1)
-    previous = None
+    done = centres.clone()  # final centres, filled in as rows settle
+    rows = torch.arange(b, device=x.device)  # the rows still iterating
+    xs, xs_sq, ws, cs = x, x_sq, w, centres
+    previous: Tensor | None = None
+    comparable = torch.zeros(b, dtype=torch.bool, device=x.device)  # previous labels are from these centres
+    for _ in range(iters):
+        labels, dist = _assign(xs, xs_sq, cs)
+        if previous is not None:
+            settled = comparable & (labels == previous).all(-1)
+            n_settled = int(settled.sum())
+            if n_settled == len(rows):
+                break
+            # drop settled rows once they are a quarter of those left (copying the rest costs a pass);
+            # until then they iterate on, at their fixed point
+            if 4 * n_settled >= len(rows):
+                done[rows[settled]] = cs[settled]
+                going = ~settled
+                rows, xs, xs_sq, cs = rows[going], xs[going], xs_sq[going], cs[going]
+                ws = None if ws is None else ws[going]
+                labels, dist = labels[going], dist[going]
+        cs, comparable, previous = _lloyd_update(xs, labels, dist, k, cs, ws)
+    done[rows] = cs
+    return _result(x, x_sq, done, k, w)
+
+
+def _checked(x: Tensor, k: int, weights: Tensor | None) -> tuple[Tensor, Tensor | None]:
+    if k > x.shape[1]:
+        raise ValueError(f"batched_kmeans: k={k} clusters need at least as many points, got {x.shape[1]}")
+    return x.detach(), None if weights is None else weights.detach().to(x.dtype)
+
+
+def _lloyd_update(
+    x: Tensor, labels: Tensor, dist: Tensor, k: int, centres: Tensor, w: Tensor | None
+) -> tuple[Tensor, Tensor, Tensor]:
+    """One Lloyd update from ``labels``: the new centres, which rows kept every cluster (so that their
+    next labels can be compared with these), and the labels to compare with.
+
+    An emptied cluster is re-seeded at one of the points farthest from their centres (scikit-learn's
+    rule); such a row is not comparable at the next iteration.
+    """
+    rows = torch.arange(x.shape[0], device=x.device)
+    centres, counts = _means(x, labels, k, centres, w)
+    empty = counts == 0
+    reseeded = empty.any(-1)
+    if bool(reseeded.any()):  # rare: re-seed each empty cluster at one of the points farthest from theirs
+        far = (dist if w is None else dist.masked_fill(w <= 0, -1.0)).topk(k, dim=-1).indices  # (B, K)
+        rank = (empty.long().cumsum(-1) - 1).clamp_min(0)
+        centres = torch.where(empty.unsqueeze(-1), x[rows[:, None], far.gather(-1, rank)], centres)
+    return centres, ~reseeded, labels
+
+
+def _result(x: Tensor, x_sq: Tensor, centres: Tensor, k: int, w: Tensor | None) -> KMeansResult:
+    """Labels, means and counts of a final assignment to ``centres``."""
+    labels, _ = _assign(x, x_sq, centres)
+    centres, counts = _means(x, labels, k, centres, w)
+    return KMeansResult(
+        labels=labels, centres=centres, counts=counts.long() if w is None else counts, points=x, weights=w
+    )
+
+
+@torch.no_grad()
+def _lloyd_every_row(
+    x: Tensor,
+    k: int,
+    iters: int = 20,
+    generator: torch.Generator | None = None,
+    weights: Tensor | None = None,
+) -> KMeansResult:
+    """:func:`batched_kmeans` iterating every row until all are at a fixed point (or ``iters``): the
+    straightforward loop, kept as the reference the row-by-row early exit is tested against."""
+    x, w = _checked(x, k, weights)
+    centres = kmeans_plusplus(x, k, generator, w)
+    x_sq = (x * x).sum(-1)
+    previous, comparable = None, False
     for _ in range(iters):
         labels, dist = _assign(x, x_sq, centres)
-        if previous is not None and torch.equal(labels, previous):
-            break  # a fixed point: further iterations would change nothing
-        centres, counts = _means(x, labels, k, centres, w)
-        empty = counts == 0
-        previous = labels
-        if bool(empty.any()):  # rare: re-seed each empty cluster at one of the points farthest from theirs
-            far = (dist if w is None else dist.masked_fill(w <= 0, -1.0)).topk(k, dim=-1).indices  # (B, K)
-            rank = (empty.long().cumsum(-1) - 1).clamp_min(0)
-            centres = torch.where(empty.unsqueeze(-1), x[rows[:, None], far.gather(-1, rank)], centres)
-            previous = None
-    labels, dist = _assign(x, x_sq, centres)
-    centres, counts = _means(x, labels, k, centres, w)
-    sq = (x - centres.gather(1, labels[..., None].expand(b, s, d))) ** 2
-    inertia = sq.sum((1, 2)) if w is None else (sq.sum(-1) * w).sum(-1)
-    return KMeansResult(
-        labels=labels, centres=centres, counts=counts.long() if w is None else counts, inertia=inertia
-    )
+        if previous is not None and comparable and torch.equal(labels, previous):
+            break
+        centres, rows_comparable, previous = _lloyd_update(x, labels, dist, k, centres, w)
+        comparable = bool(rows_comparable.all())
+    return _result(x, x_sq, centres, k, w)
 
 
 def cluster_means(

@@ -9,9 +9,9 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Sequence
-from typing import Any
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 
@@ -269,11 +269,16 @@ class AttentionPool(nn.Module):
         """Attention of each path's owner's query over the nodes along the path.
 
         Keys and values are ``W(h_node + p_t)``, ``p_t`` an optional code for the position along the path.
-        The query depends only on the batch element, so everything is split into per-node and
-        per-position terms computed once (scores ``q·W_k h_n`` and ``q·W_k p_t``, values ``W_v h_n`` and
-        ``W_v p_t``); per path only a gather of those scores, a softmax and a weighted sum remain, done by
-        :class:`_PathAttention` in cache-sized chunks of paths sorted by length, so no
-        ``(paths × positions × embed_dim)`` tensor is ever materialised (issue 10).
+        The query depends only on the batch element, so a score ``s = q·W_k (h_n + p_t)`` and a value
+        ``W_v (h_n + p_t)`` belong to an (owner, node, position) triple, not to a path: they are computed
+        once for each triple some path uses, as the rows ``[e·v, e]`` of a table with ``e = exp(s − m)``
+        (``m`` the largest score of the owner, per head). Every path's context is then one sum of its
+        rows, ``Σ e·v / Σ e`` per head (``F.embedding_bag``), the softmax-weighted mean of its values.
+        No ``(paths × positions × embed_dim)`` tensor is materialised, and the gradient is autograd's
+        (issue 10).
+
+        A path whose scores all lie far (~70) below its owner's largest would lose its weights to
+        underflow; such rows (none in practice) are recomputed exactly by :meth:`along_paths_gathered`.
 
         :param query: ``(B, query_dim)``; :param nodes: ``(B, N, key_dim)``.
         :param paths: ``(P, H)`` node indices within the owner's graph, −1 for none.
@@ -284,141 +289,60 @@ class AttentionPool(nn.Module):
         p, h = paths.shape
         heads, dim = self.num_heads, self.head_dim
         mask = paths >= 0
+        if not bool(mask.any()):
+            return self.out_proj(nodes.new_zeros(p, self.embed_dim)) * mask.any(-1, keepdim=True)
         q = self._heads(self.q_proj(query))  # (B, heads, d)
         scale = 1.0 / math.sqrt(dim)
         node_scores = (self._heads(self.k_proj(nodes)) * q.unsqueeze(1)).sum(-1) * scale  # (B, N, heads)
         node_values = self._heads(self.v_proj(nodes)).reshape(b * n, heads, dim)
-        if positions is None:
-            pos_scores = node_scores.new_zeros(b, h, heads)
-            pos_values = node_values.new_zeros(h, heads, dim)
-        else:
+        # the (owner, node, position) triples the paths use, as flat ids, each once
+        t = torch.arange(h, device=paths.device)
+        triple = ((owner[:, None] * n + paths) * h + t)[mask]  # path by path, in position order
+        used = torch.zeros(b * n * h, dtype=torch.bool, device=paths.device)
+        used[triple] = True
+        ids = used.nonzero().squeeze(-1)  # (U,)
+        row_of = used.long().cumsum(0) - 1
+        flat_node, pos = ids // h, ids % h
+        own = flat_node // n
+        scores = node_scores.reshape(b * n, heads).index_select(0, flat_node)  # (U, heads)
+        values = node_values.index_select(0, flat_node)  # (U, heads, d)
+        if positions is not None:
             pos_keys = self._heads(positions[:h] @ self.k_proj.weight.T)  # (H, heads, d)
             pos_scores = torch.einsum("thd,bhd->bth", pos_keys, q) * scale  # (B, H, heads)
-            pos_values = self._heads(positions[:h] @ self.v_proj.weight.T)  # (H, heads, d)
-        # one padding row: score −inf (weight exactly 0) and value 0 for the positions a path lacks
-        pad = b * n
-        node_scores = torch.cat(
-            [node_scores.reshape(b * n, heads), node_scores.new_full((1, heads), -math.inf)]
+            scores = scores + pos_scores.reshape(b * h, heads).index_select(0, own * h + pos)
+            values = values + self._heads(positions[:h] @ self.v_proj.weight.T).index_select(0, pos)
+        peak = scores.new_full((b, heads), -math.inf).scatter_reduce_(
+            0, own[:, None].expand(-1, heads), scores.detach(), "amax"
         )
-        node_values = torch.cat([node_values, node_values.new_zeros(1, heads, dim)])
-        # sort paths by their last node's position so that each chunk is only as wide as it needs
-        width = torch.where(mask, torch.arange(1, h + 1, device=paths.device), 0).amax(-1)  # (P,)
-        order = torch.argsort(width, stable=True)
-        widths = width[order]
-        nonempty = int((widths > 0).sum())
-        ctx = node_values.new_zeros(p, heads, dim)
-        if nonempty:
-            keep = order[p - nonempty :]
-            index = torch.where(mask, owner[:, None] * n + paths, pad)[keep]
-            # chunk bounds on the host: ``tolist`` once, not one sync per chunk
-            w_list = widths[p - nonempty :].tolist()
-            bounds = _chunks(w_list, _CHUNK_ELEMENTS // (heads * dim))
-            out = _PathAttention.apply(
-                node_scores, pos_scores, node_values, pos_values, index, owner[keep], bounds
-            )
-            ctx = ctx.index_copy(0, keep, out)
-        return self.out_proj(ctx.flatten(1)) * mask.any(-1, keepdim=True)
+        weights = torch.exp(scores - peak.index_select(0, own))  # (U, heads), in (0, 1]
+        table = torch.cat([(weights.unsqueeze(-1) * values).flatten(1), weights], 1)  # (U, heads·(d + 1))
+        counts = mask.sum(-1)
+        sums = F.embedding_bag(row_of[triple], table, counts.cumsum(0) - counts, mode="sum")
+        total = sums[:, heads * dim :]  # (P, heads): Σ e
+        ctx = sums[:, : heads * dim].view(p, heads, dim) / total.clamp_min(_TINY_TOTAL).unsqueeze(-1)
+        out = self.out_proj(ctx.flatten(1))
+        lost = (total < _TINY_TOTAL).any(-1) & mask.any(-1)
+        if bool(lost.any()):  # underflow: recompute those paths exactly
+            rows = lost.nonzero().squeeze(-1)
+            exact = self.along_paths_gathered(query, nodes, paths[rows], owner[rows], positions)
+            out = out.index_put((rows,), exact)
+        return out * mask.any(-1, keepdim=True)
+
+    def along_paths_gathered(
+        self, query: Tensor, nodes: Tensor, paths: Tensor, owner: Tensor, positions: Tensor | None = None
+    ) -> Tensor:
+        """:meth:`along_paths` the straightforward way: each path's node encodings (+ position code)
+        copied out, then plain attention. Exact for any scores, at ``P × H × key_dim`` memory; the
+        reference the fast form is tested against."""
+        keys = nodes[owner[:, None], paths.clamp_min(0)]
+        if positions is not None:
+            keys = keys + positions[: paths.shape[1]]
+        return self(query[owner], keys, paths >= 0)
 
     def extra_repr(self) -> str:
         return f"embed_dim={self.embed_dim}, num_heads={self.num_heads}"
 
 
-#: elements (path positions × embed_dim) per chunk of :class:`_PathAttention`: ~2 MB of float32, so a
-#: chunk's temporaries stay in cache and are reused by the allocator instead of faulting in fresh pages.
-_CHUNK_ELEMENTS = 1 << 19
-
-
-def _chunks(widths: list[int], budget: int, step: int = 64) -> list[tuple[int, int, int]]:
-    """``(start, end, width)`` chunks of rows sorted by ascending ``widths``, each of at most ``budget``
-    positions (rows × the widest row's width) or a single row; grown ``step`` rows at a time."""
-    out, start, total = [], 0, len(widths)
-    while start < total:
-        end = start + 1
-        while end < total:
-            nxt = min(end + step, total)
-            if (nxt - start) * widths[nxt - 1] > budget:
-                break
-            end = nxt
-        out.append((start, end, max(1, widths[end - 1])))
-        start = end
-    return out
-
-
-class _PathAttention(torch.autograd.Function):
-    """Softmax-weighted sums along paths, chunk by chunk, recomputing instead of storing.
-
-    ``ctx[p] = Σ_t softmax_t(S[i_pt] + Ps[o_p, t]) · (V[i_pt] + Pv[t])`` with ``S`` (M, h) node scores,
-    ``Ps`` (B, H, h) position scores, ``V`` (M, h, d) node values, ``Pv`` (H, h, d) position values,
-    ``i`` (P, H) row indices (a padding row with score −inf where a path has no node) and ``o`` (P,)
-    owners. Forward keeps only the softmax weights; backward regathers each chunk's values (cheaper on a
-    CPU than keeping ``P × H × h × d`` of them alive) and accumulates the table gradients with
-    ``index_add_``.
-    """
-
-    @staticmethod
-    def forward(  # type: ignore[override]
-        ctx: Any,
-        scores: Tensor,
-        pos_scores: Tensor,
-        values: Tensor,
-        pos_values: Tensor,
-        index: Tensor,
-        owner: Tensor,
-        bounds: list[tuple[int, int, int]],
-    ) -> Tensor:
-        p, heads, dim = index.shape[0], values.shape[1], values.shape[2]
-        out = values.new_empty(p, heads, dim)
-        weights = []  # kept for backward: (c, width, h) per chunk, a quarter of the gathered values
-        for start, end, width in bounds:
-            w, g = _PathAttention._chunk(
-                scores, pos_scores, values, pos_values, index, owner, start, end, width
-            )
-            torch.sum(w.unsqueeze(-1) * g, 1, out=out[start:end])
-            weights.append(w)
-        ctx.save_for_backward(values, pos_values, index, owner)
-        ctx.shapes = (scores.shape, pos_scores.shape)
-        ctx.bounds, ctx.weights = bounds, weights
-        return out
-
-    @staticmethod
-    def _chunk(
-        scores: Tensor,
-        pos_scores: Tensor,
-        values: Tensor,
-        pos_values: Tensor,
-        index: Tensor,
-        owner: Tensor,
-        start: int,
-        end: int,
-        width: int,
-    ) -> tuple[Tensor, Tensor]:
-        """Weights ``(c, width, h)`` and values ``(c, width, h, d)`` of rows ``start:end``."""
-        idx = index[start:end, :width]
-        c = idx.shape[0]
-        s = scores.index_select(0, idx.reshape(-1)).view(c, width, -1)
-        s = s + pos_scores[:, :width].index_select(0, owner[start:end])
-        g = values.index_select(0, idx.reshape(-1)).view(c, width, *values.shape[1:]) + pos_values[:width]
-        return torch.softmax(s, 1), g
-
-    @staticmethod
-    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
-        values, pos_values, index, owner = ctx.saved_tensors
-        (scores_shape, pos_scores_shape), weights = ctx.shapes, ctx.weights
-        g_scores = values.new_zeros(scores_shape)
-        g_pos_scores = values.new_zeros(pos_scores_shape)
-        g_values, g_pos_values = torch.zeros_like(values), torch.zeros_like(pos_values)
-        heads, dim = values.shape[1], values.shape[2]
-        for (start, end, width), w in zip(ctx.bounds, weights, strict=True):
-            c = end - start
-            idx = index[start:end, :width].reshape(-1)
-            g = values.index_select(0, idx).view(c, width, heads, dim) + pos_values[:width]
-            go = grad[start:end].unsqueeze(1)  # (c, 1, h, d)
-            g_w = (g * go).sum(-1)  # (c, width, h)
-            src = w.unsqueeze(-1) * go  # gradient of each gathered value
-            g_values.index_add_(0, idx, src.view(-1, heads, dim))
-            g_pos_values[:width] += src.sum(0)
-            g_s = w * (g_w - (w * g_w).sum(1, keepdim=True))  # softmax backward
-            g_scores.index_add_(0, idx, g_s.view(-1, heads))
-            g_pos_scores[:, :width].index_add_(0, owner[start:end], g_s)
-        ctx.weights = None
-        return g_scores, g_pos_scores, g_values, g_pos_values, None, None, None
+#: a softmax denominator below this has lost its weights to underflow (float32 keeps full precision
+#: down to ~1e-38, so a path's largest weight must be e^-69 of its owner's for this)
+_TINY_TOTAL = 1e-30
