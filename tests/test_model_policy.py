@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
@@ -46,6 +47,34 @@ def test_outgoing_probabilities_sum_to_one_at_every_real_node():
     real = enc.node_mask.reshape(-1)
     torch.testing.assert_close(total[real], torch.ones(int(real.sum())))
     assert torch.isfinite(pol.edge_log_prob).all() and torch.isfinite(pol.end_log_prob).all()
+
+
+def test_edge_scores_equal_the_mlp_on_concatenated_edge_inputs():
+    """The header projects each input once where it lives and gathers per edge; that must be the
+    paper's MLP on ``[h_motion, h_u, h_v, one-hot(type)]`` per edge, outputs and gradients."""
+    _, enc, _ = encode()
+    torch.manual_seed(1)
+    header = PolicyHeader()
+    nodes = enc.nodes.detach().clone().requires_grad_()
+    motion = enc.motion.detach().clone().requires_grad_()
+    enc = dataclasses.replace(enc, nodes=nodes, motion=motion)
+    b, n = enc.node_mask.shape
+    flat = nodes.reshape(b * n, -1)
+    src, dst = enc.edge_index
+    one_hot = torch.nn.functional.one_hot(enc.edge_type, 2).float()
+    edge_ref = header.edge_mlp(motion[src // n], flat[src], flat[dst], one_hot).squeeze(-1)
+    real = enc.node_mask.reshape(-1).nonzero().squeeze(-1)
+    end_ref = header.end_mlp(motion[real // n], flat[real]).squeeze(-1)
+    ref = segment_log_softmax(torch.cat([edge_ref, end_ref]), torch.cat([src, real]), b * n)
+    pol = header(enc)
+    fast = torch.cat([pol.edge_log_prob, pol.end_log_prob.reshape(-1)[real]])
+    torch.testing.assert_close(fast, ref, atol=1e-5, rtol=1e-5)
+    weight = torch.randn(len(ref), generator=torch.Generator().manual_seed(2))
+    params = [nodes, motion, *header.parameters()]
+    g_fast = torch.autograd.grad((fast * weight).sum(), params)
+    g_ref = torch.autograd.grad((ref * weight).sum(), params)
+    for a, r in zip(g_fast, g_ref, strict=True):
+        torch.testing.assert_close(a, r, atol=1e-4, rtol=1e-4)
 
 
 @pytest.mark.parametrize("proximal", [True, False])

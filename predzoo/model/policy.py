@@ -14,7 +14,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from predzoo.model.layers import (
@@ -110,10 +109,26 @@ class PolicyHeader(nn.Module):
         b, n = enc.node_mask.shape
         flat = enc.nodes.reshape(b * n, -1)
         src, dst = enc.edge_index
-        edge_type = F.one_hot(enc.edge_type, NUM_EDGE_TYPES).to(flat.dtype)
-        edge_logit = self.edge_mlp(enc.motion[src // n], flat[src], flat[dst], edge_type).squeeze(-1)
         real = enc.node_mask.reshape(-1).nonzero().squeeze(-1)
-        end_logit = self.end_mlp(enc.motion[real // n], flat[real]).squeeze(-1)
+        # each input of the first layer projected where it lives (per batch element, per node, per edge
+        # type) and the projections gathered per edge: the same layer as on the concatenated per-edge
+        # inputs, on ~3x fewer rows (a SUMO-town batch has ~3 edges per node)
+        edge, end = self.edge_mlp.head, self.end_mlp.head
+        types = edge.project(3, torch.eye(NUM_EDGE_TYPES, dtype=flat.dtype, device=flat.device))
+        edge_pre = (
+            edge.linear.bias
+            + edge.project(0, enc.motion).index_select(0, src // n)
+            + edge.project(1, flat).index_select(0, src)
+            + edge.project(2, flat).index_select(0, dst)
+            + types.index_select(0, enc.edge_type)
+        )
+        edge_logit = self.edge_mlp.tail_from(edge_pre).squeeze(-1)
+        end_pre = (
+            end.linear.bias
+            + end.project(0, enc.motion).index_select(0, real // n)
+            + end.project(1, flat).index_select(0, real)
+        )
+        end_logit = self.end_mlp.tail_from(end_pre).squeeze(-1)
         logp = segment_log_softmax(torch.cat([edge_logit, end_logit]), torch.cat([src, real]), b * n)
         end = torch.zeros(b * n, dtype=logp.dtype, device=logp.device).index_put((real,), logp[len(src) :])
         return PolicyOutput(
