@@ -12,6 +12,9 @@ or as pytest-benchmark tests (cache from ``PREDZOO_BENCH_CACHE``, skipped when u
 
     PREDZOO_BENCH_CACHE=<cache> python -m pytest benchmarks/bench_real.py --benchmark-enable -q
 
+``--checkpoint`` (``PREDZOO_BENCH_CHECKPOINT`` under pytest) times a trained gat2 + pgp checkpoint instead
+of a fresh model: its policy concentrates the roll-outs on few traversals, as in most of fine-tuning.
+
 Components are timed by wrapping the decoder's pieces (encoder, policy, traversal sampling, route
 context, trajectory MLP, K-means, loss) with wall-clock timers, so the script measures any checkout
 whose model has those pieces: point ``PYTHONPATH`` at another checkout's packages to time it side by
@@ -326,8 +329,11 @@ def test_real_batch(benchmark: Any, stage: str, samples: int) -> None:
     """One step (forward, backward, Adam; or inference) on the first 32 targets; components in extra_info."""
     batch = _pytest_batch()
     result: dict[str, float] = {}
+    checkpoint = os.environ.get("PREDZOO_BENCH_CHECKPOINT") or None
     benchmark.pedantic(
-        lambda: result.update(measure(batch, samples=samples, stage=stage, rounds=1, warmup=0)),
+        lambda: result.update(
+            measure(batch, samples=samples, stage=stage, rounds=1, warmup=0, checkpoint=checkpoint)
+        ),
         rounds=5,
         warmup_rounds=1,
     )
