@@ -7,6 +7,7 @@ import pytest
 import torch
 from sklearn.cluster import KMeans
 
+import predzoo.model.kmeans as kmeans_module
 from predzoo.model.kmeans import _lloyd_every_row, batched_kmeans, cluster_means
 
 
@@ -96,6 +97,35 @@ def test_rows_leaving_at_their_fixed_point_change_nothing(weighted, iters):
         assert torch.equal(fast.labels, ref.labels)
         assert torch.equal(fast.centres, ref.centres)
         assert torch.equal(fast.counts, ref.counts)
+
+
+def test_early_exit_after_reseeding_empty_clusters(monkeypatch):
+    """Few points, half of them on one spot, some of weight 0: clusters empty and are re-seeded
+    mid-loop, after which a row's labels must not count as settled until they repeat under the new
+    centres (without that rule, 6 of these 400 cases come out differently)."""
+    reseeded = []
+    update = kmeans_module._lloyd_update
+
+    def spy(*args):
+        out = update(*args)
+        reseeded.append(int((~out[1]).sum()))
+        return out
+
+    monkeypatch.setattr(kmeans_module, "_lloyd_update", spy)
+    for seed in range(200):
+        g = torch.Generator().manual_seed(seed)
+        b, k = 7, 4
+        s = int(torch.randint(k, 3 * k, (1,), generator=g))
+        x = torch.randn(b, s, 2, generator=g)
+        x = torch.where((torch.rand(b, s, generator=g) < 0.5)[..., None], x[:, :1].expand_as(x), x)
+        w = (torch.rand(b, s, generator=g) > 0.3).float()
+        for weights in (None, w):
+            fast = batched_kmeans(x, k, 18, torch.Generator().manual_seed(seed), weights)
+            ref = _lloyd_every_row(x, k, 18, torch.Generator().manual_seed(seed), weights)
+            assert torch.equal(fast.labels, ref.labels)
+            assert torch.equal(fast.centres, ref.centres)
+            assert torch.equal(fast.counts, ref.counts)
+    assert sum(reseeded) > 100  # the re-seeding branch is exercised
 
 
 def test_too_few_points():

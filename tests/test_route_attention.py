@@ -98,6 +98,16 @@ def test_padding_nodes_and_positions():
     assert_equivalent(pool, query, nodes, paths, owner, sinusoidal_positions(5, 6))
 
 
+def test_paths_without_any_node():
+    """P > 0 paths, none with a node: zero contexts, and the same (zero) gradients as the reference,
+    so every parameter takes part in the graph (as DDP without ``find_unused_parameters`` needs)."""
+    g = torch.Generator().manual_seed(5)
+    pool = _pool(4)
+    query, nodes = torch.randn(2, 8, generator=g), torch.randn(2, 3, 6, generator=g)
+    paths, owner = torch.full((4, 5), -1), torch.tensor([0, 1, 1, 0])
+    assert_equivalent(pool, query, nodes, paths, owner, sinusoidal_positions(5, 6))
+
+
 def test_no_paths_at_all():
     pool = _pool()
     out = pool.along_paths(
@@ -138,19 +148,21 @@ def test_traversals_of_real_batches(source, fixture_root):
     assert_equivalent(model.decoder.attention, enc.motion, enc.nodes, paths, owner, model.decoder.positions)
 
 
-def test_scores_far_apart_underflow_and_are_recomputed():
-    """One owner's paths whose scores lie ~1000 apart: the path far below its owner's peak has every
-    exp-weight underflow to zero in the shared table, and must still get its exact context."""
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_scores_far_apart_underflow_and_are_recomputed(dtype):
+    """Two owners; some of owner 0's paths have scores ~1000 below its peak, so every exp-weight of
+    theirs underflows to zero in the shared table, and they must still get their exact context (with
+    position codes, beside paths that do not underflow)."""
     g = torch.Generator().manual_seed(4)
-    pool = _pool(3)
-    query, nodes = torch.randn(1, 8, generator=g), torch.randn(1, 4, 6, generator=g)
+    pool = _pool(3).to(dtype)
+    query, nodes = torch.randn(2, 8, generator=g, dtype=dtype), torch.randn(2, 4, 6, generator=g, dtype=dtype)
     with torch.no_grad():  # scores of node 0 ≫ those of nodes 2, 3: q·W_k h differs by ~1000
         pool.q_proj.weight.zero_()
         pool.q_proj.bias.fill_(1.0)
-        pool.k_proj.weight.zero_()
         pool.k_proj.weight[:, 0] = 1.0
-    nodes[0, :, 0] = torch.tensor([500.0, 0.0, -500.0, -490.0])
-    paths = torch.tensor([[0, 1, -1], [2, 3, -1], [3, -1, -1], [1, 2, 3]])
-    owner = torch.zeros(4, dtype=torch.long)
-    assert_equivalent(pool, query, nodes, paths, owner, None)
-    assert torch.isfinite(pool.along_paths(query, nodes, paths, owner)).all()
+    nodes[0, :, 0] = torch.tensor([500.0, 0.0, -500.0, -490.0], dtype=dtype)
+    paths = torch.tensor([[0, 1, -1], [2, 3, -1], [3, -1, -1], [1, 2, 3], [-1, 2, 3], [0, 1, 2]])
+    owner = torch.tensor([0, 0, 0, 0, 0, 1])
+    positions = sinusoidal_positions(3, 6).to(dtype)
+    assert_equivalent(pool, query, nodes, paths, owner, positions)
+    assert torch.isfinite(pool.along_paths(query, nodes, paths, owner, positions)).all()

@@ -15,7 +15,7 @@ how a decoder drops samples without changing the batch's shape (``SamplingConfig
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
@@ -32,8 +32,8 @@ class KMeansResult:
     #: (B, K) int64 points per cluster (with weights: the summed weight of its points, float).
     counts: Tensor
     #: (B, S, D) the points clustered, and their (B, S) weights (``None``: all 1).
-    points: Tensor
-    weights: Tensor | None = None
+    points: Tensor = field(repr=False, compare=False)
+    weights: Tensor | None = field(default=None, repr=False, compare=False)
 
     @property
     def inertia(self) -> Tensor:

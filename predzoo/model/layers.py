@@ -277,8 +277,8 @@ class AttentionPool(nn.Module):
         No ``(paths × positions × embed_dim)`` tensor is materialised, and the gradient is autograd's
         (issue 10).
 
-        A path whose scores all lie far (~70) below its owner's largest would lose its weights to
-        underflow; such rows (none in practice) are recomputed exactly by :meth:`along_paths_gathered`.
+        A path whose scores all lie far below its owner's largest (~70 in float32) would lose its weights
+        to underflow; such rows (none in practice) are recomputed exactly by :meth:`along_paths_gathered`.
 
         :param query: ``(B, query_dim)``; :param nodes: ``(B, N, key_dim)``.
         :param paths: ``(P, H)`` node indices within the owner's graph, −1 for none.
@@ -289,8 +289,6 @@ class AttentionPool(nn.Module):
         p, h = paths.shape
         heads, dim = self.num_heads, self.head_dim
         mask = paths >= 0
-        if not bool(mask.any()):
-            return self.out_proj(nodes.new_zeros(p, self.embed_dim)) * mask.any(-1, keepdim=True)
         q = self._heads(self.q_proj(query))  # (B, heads, d)
         scale = 1.0 / math.sqrt(dim)
         node_scores = (self._heads(self.k_proj(nodes)) * q.unsqueeze(1)).sum(-1) * scale  # (B, N, heads)
@@ -319,9 +317,10 @@ class AttentionPool(nn.Module):
         counts = mask.sum(-1)
         sums = F.embedding_bag(row_of[triple], table, counts.cumsum(0) - counts, mode="sum")
         total = sums[:, heads * dim :]  # (P, heads): Σ e
-        ctx = sums[:, : heads * dim].view(p, heads, dim) / total.clamp_min(_TINY_TOTAL).unsqueeze(-1)
+        tiny = _tiny_total(total.dtype)
+        ctx = sums[:, : heads * dim].view(p, heads, dim) / total.clamp_min(tiny).unsqueeze(-1)
         out = self.out_proj(ctx.flatten(1))
-        lost = (total < _TINY_TOTAL).any(-1) & mask.any(-1)
+        lost = (total < tiny).any(-1) & mask.any(-1)
         if bool(lost.any()):  # underflow: recompute those paths exactly
             rows = lost.nonzero().squeeze(-1)
             exact = self.along_paths_gathered(query, nodes, paths[rows], owner[rows], positions)
@@ -343,6 +342,9 @@ class AttentionPool(nn.Module):
         return f"embed_dim={self.embed_dim}, num_heads={self.num_heads}"
 
 
-#: a softmax denominator below this has lost its weights to underflow (float32 keeps full precision
-#: down to ~1e-38, so a path's largest weight must be e^-69 of its owner's for this)
-_TINY_TOTAL = 1e-30
+def _tiny_total(dtype: torch.dtype) -> float:
+    """A softmax denominator below this has lost precision to underflow: the smallest normal number over
+    the machine epsilon (~1e-31 in float32, a path whose largest weight is e^-71 of its owner's; 0.06 in
+    float16, whose exponent range is small)."""
+    info = torch.finfo(dtype)
+    return info.tiny / info.eps
