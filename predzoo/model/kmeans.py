@@ -117,7 +117,9 @@ def batched_kmeans(
     moving only: the result is that of iterating every row ``iters`` times (:func:`_lloyd_every_row`,
     the reference ``tests/test_model_kmeans.py`` holds it to), at a fraction of the cost when rows settle
     at different iterations (issue 10: at S = 1000 a trained PGP's rows settle between iterations 4
-    and 40).
+    and 40). Bit for bit on the CPU, where a batched matrix product gives each row the same digits
+    whatever the batch size; cuBLAS may pick another kernel for the smaller batch, so on a GPU a
+    near-tie label can differ (still a valid Lloyd iteration).
 
     :param x: ``(B, S, D)`` points (detached internally; gradients are for the caller's own means).
     :param k: number of clusters; must not exceed ``S``.
