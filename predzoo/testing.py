@@ -14,8 +14,10 @@ import numpy as np
 from predzoo.schema import END, SceneSample
 
 if TYPE_CHECKING:
+    import torch
     from torch import Tensor
 
+    from predzoo.model.kmeans import KMeansResult
     from predzoo.model.layers import AttentionPool
 
 
@@ -137,3 +139,30 @@ def reference_along_paths(
     """Route attention the straightforward way: per-path copies of the node encodings (+ position
     code), then plain attention; what ``AttentionPool.along_paths`` computes without the copies."""
     return pool.along_paths_gathered(query, nodes, paths, owner, positions)
+
+
+def reference_kmeans(
+    x: Tensor,
+    k: int,
+    iters: int = 20,
+    generator: torch.Generator | None = None,
+    weights: Tensor | None = None,
+) -> KMeansResult:
+    """:func:`~predzoo.model.kmeans.batched_kmeans` the straightforward way: every row iterated until all
+    are at a fixed point (or ``iters``); what the row-by-row early exit must reproduce bit for bit."""
+    import torch
+
+    from predzoo.model import kmeans
+
+    with torch.no_grad():
+        x, w = kmeans._checked(x, k, weights)
+        centres = kmeans.kmeans_plusplus(x, k, generator, w)
+        x_sq = (x * x).sum(-1)
+        previous, comparable = None, False
+        for _ in range(iters):
+            labels, dist = kmeans._assign(x, x_sq, centres)
+            if previous is not None and comparable and torch.equal(labels, previous):
+                break
+            centres, rows_comparable = kmeans._lloyd_update(x, labels, dist, k, centres, w)
+            previous, comparable = labels, bool(rows_comparable.all())
+        return kmeans._result(x, x_sq, centres, k, w)

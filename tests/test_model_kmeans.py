@@ -8,7 +8,8 @@ import torch
 from sklearn.cluster import KMeans
 
 import predzoo.model.kmeans as kmeans_module
-from predzoo.model.kmeans import _lloyd_every_row, batched_kmeans, cluster_means
+from predzoo.model.kmeans import batched_kmeans, cluster_means
+from predzoo.testing import reference_kmeans
 
 
 def test_inertia_agrees_with_scikit_learn():
@@ -93,7 +94,7 @@ def test_rows_leaving_at_their_fixed_point_change_nothing(weighted, iters):
         if weighted:
             w = (torch.rand(x.shape[:2], generator=torch.Generator().manual_seed(seed)) > 0.3).float()
         fast = batched_kmeans(x, 10, iters, torch.Generator().manual_seed(seed), w)
-        ref = _lloyd_every_row(x, 10, iters, torch.Generator().manual_seed(seed), w)
+        ref = reference_kmeans(x, 10, iters, torch.Generator().manual_seed(seed), w)
         assert torch.equal(fast.labels, ref.labels)
         assert torch.equal(fast.centres, ref.centres)
         assert torch.equal(fast.counts, ref.counts)
@@ -121,7 +122,7 @@ def test_early_exit_after_reseeding_empty_clusters(monkeypatch):
         w = (torch.rand(b, s, generator=g) > 0.3).float()
         for weights in (None, w):
             fast = batched_kmeans(x, k, 18, torch.Generator().manual_seed(seed), weights)
-            ref = _lloyd_every_row(x, k, 18, torch.Generator().manual_seed(seed), weights)
+            ref = reference_kmeans(x, k, 18, torch.Generator().manual_seed(seed), weights)
             assert torch.equal(fast.labels, ref.labels)
             assert torch.equal(fast.centres, ref.centres)
             assert torch.equal(fast.counts, ref.counts)

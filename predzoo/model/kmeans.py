@@ -114,7 +114,7 @@ def batched_kmeans(
 
     A row whose assignment stops changing is at a fixed point (the same labels give the same means, which
     give the same labels), so it leaves the loop and the remaining iterations run on the rows still
-    moving only: the result is that of iterating every row ``iters`` times (:func:`_lloyd_every_row`,
+    moving only: the result is that of iterating every row ``iters`` times (:func:`predzoo.testing.reference_kmeans`,
     the reference ``tests/test_model_kmeans.py`` holds it to), at a fraction of the cost when rows settle
     at different iterations (issue 10: at S = 1000 a trained PGP's rows settle between iterations 4
     and 40). Bit for bit on the CPU, where a batched matrix product gives each row the same digits
@@ -152,7 +152,8 @@ def batched_kmeans(
                 rows, xs, xs_sq, cs = rows[going], xs[going], xs_sq[going], cs[going]
                 ws = None if ws is None else ws[going]
                 labels, dist = labels[going], dist[going]
-        cs, comparable, previous = _lloyd_update(xs, labels, dist, k, cs, ws)
+        cs, comparable = _lloyd_update(xs, labels, dist, k, cs, ws)
+        previous = labels
     done[rows] = cs
     return _result(x, x_sq, done, k, w)
 
@@ -165,9 +166,9 @@ def _checked(x: Tensor, k: int, weights: Tensor | None) -> tuple[Tensor, Tensor 
 
 def _lloyd_update(
     x: Tensor, labels: Tensor, dist: Tensor, k: int, centres: Tensor, w: Tensor | None
-) -> tuple[Tensor, Tensor, Tensor]:
-    """One Lloyd update from ``labels``: the new centres, which rows kept every cluster (so that their
-    next labels can be compared with these), and the labels to compare with.
+) -> tuple[Tensor, Tensor]:
+    """One Lloyd update from ``labels``: the new centres, and which rows kept every cluster (so that
+    their next labels can be compared with these).
 
     An emptied cluster is re-seeded at one of the points farthest from their centres (scikit-learn's
     rule); such a row is not comparable at the next iteration.
@@ -180,7 +181,7 @@ def _lloyd_update(
         far = (dist if w is None else dist.masked_fill(w <= 0, -1.0)).topk(k, dim=-1).indices  # (B, K)
         rank = (empty.long().cumsum(-1) - 1).clamp_min(0)
         centres = torch.where(empty.unsqueeze(-1), x[rows[:, None], far.gather(-1, rank)], centres)
-    return centres, ~reseeded, labels
+    return centres, ~reseeded
 
 
 def _result(x: Tensor, x_sq: Tensor, centres: Tensor, k: int, w: Tensor | None) -> KMeansResult:
@@ -190,29 +191,6 @@ def _result(x: Tensor, x_sq: Tensor, centres: Tensor, k: int, w: Tensor | None) 
     return KMeansResult(
         labels=labels, centres=centres, counts=counts.long() if w is None else counts, points=x, weights=w
     )
-
-
-@torch.no_grad()
-def _lloyd_every_row(
-    x: Tensor,
-    k: int,
-    iters: int = 20,
-    generator: torch.Generator | None = None,
-    weights: Tensor | None = None,
-) -> KMeansResult:
-    """:func:`batched_kmeans` iterating every row until all are at a fixed point (or ``iters``): the
-    straightforward loop, kept as the reference the row-by-row early exit is tested against."""
-    x, w = _checked(x, k, weights)
-    centres = kmeans_plusplus(x, k, generator, w)
-    x_sq = (x * x).sum(-1)
-    previous, comparable = None, False
-    for _ in range(iters):
-        labels, dist = _assign(x, x_sq, centres)
-        if previous is not None and comparable and torch.equal(labels, previous):
-            break
-        centres, rows_comparable, previous = _lloyd_update(x, labels, dist, k, centres, w)
-        comparable = bool(rows_comparable.all())
-    return _result(x, x_sq, centres, k, w)
 
 
 def cluster_means(

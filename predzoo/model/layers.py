@@ -163,6 +163,17 @@ class ConcatLinear(nn.Module):
         start = self._starts[i]
         return x @ self.linear.weight[:, start : start + self.in_dims[i]].T
 
+    def gathered(self, *parts: tuple[Tensor, Tensor]) -> Tensor:
+        """The layer on rows whose parts are looked up: each ``(x_i, index_i)`` projects part ``i`` once
+        per row of ``x_i`` and gathers it by ``index_i``; the same as :meth:`forward` on
+        ``x_i[index_i]``, at the cost of the (fewer) rows where the parts live."""
+        if len(parts) != len(self.in_dims):
+            raise ValueError(f"{self!r} takes {len(self.in_dims)} inputs, got {len(parts)}")
+        out = self.linear.bias
+        for i, (x, index) in enumerate(parts):
+            out = out + self.project(i, x).index_select(0, index)
+        return out
+
     def forward(self, *parts: Tensor) -> Tensor:
         if len(parts) != len(self.in_dims):
             raise ValueError(f"{self!r} takes {len(self.in_dims)} inputs, got {len(parts)}")
@@ -320,12 +331,13 @@ class AttentionPool(nn.Module):
         tiny = _tiny_total(total.dtype)
         ctx = sums[:, : heads * dim].view(p, heads, dim) / total.clamp_min(tiny).unsqueeze(-1)
         out = self.out_proj(ctx.flatten(1))
-        lost = (total < tiny).any(-1) & mask.any(-1)
+        has_node = mask.any(-1)
+        lost = (total < tiny).any(-1) & has_node
         if bool(lost.any()):  # underflow: recompute those paths exactly
             rows = lost.nonzero().squeeze(-1)
             exact = self.along_paths_gathered(query, nodes, paths[rows], owner[rows], positions)
             out = out.index_put((rows,), exact)
-        return out * mask.any(-1, keepdim=True)
+        return out * has_node.unsqueeze(-1)
 
     def along_paths_gathered(
         self, query: Tensor, nodes: Tensor, paths: Tensor, owner: Tensor, positions: Tensor | None = None

@@ -111,23 +111,14 @@ class PolicyHeader(nn.Module):
         src, dst = enc.edge_index
         real = enc.node_mask.reshape(-1).nonzero().squeeze(-1)
         # each input of the first layer projected where it lives (per batch element, per node, per edge
-        # type) and the projections gathered per edge: the same layer as on the concatenated per-edge
-        # inputs, on ~3x fewer rows (a SUMO-town batch has ~3 edges per node)
-        edge, end = self.edge_mlp.head, self.end_mlp.head
-        types = edge.project(3, torch.eye(NUM_EDGE_TYPES, dtype=flat.dtype, device=flat.device))
-        edge_pre = (
-            edge.linear.bias
-            + edge.project(0, enc.motion).index_select(0, src // n)
-            + edge.project(1, flat).index_select(0, src)
-            + edge.project(2, flat).index_select(0, dst)
-            + types.index_select(0, enc.edge_type)
+        # type) and gathered per edge: the same layer as on the concatenated per-edge inputs, on ~3x
+        # fewer rows (a SUMO-town batch has ~3 edges per node)
+        types = torch.eye(NUM_EDGE_TYPES, dtype=flat.dtype, device=flat.device)
+        edge_pre = self.edge_mlp.head.gathered(
+            (enc.motion, src // n), (flat, src), (flat, dst), (types, enc.edge_type)
         )
         edge_logit = self.edge_mlp.tail_from(edge_pre).squeeze(-1)
-        end_pre = (
-            end.linear.bias
-            + end.project(0, enc.motion).index_select(0, real // n)
-            + end.project(1, flat).index_select(0, real)
-        )
+        end_pre = self.end_mlp.head.gathered((enc.motion, real // n), (flat, real))
         end_logit = self.end_mlp.tail_from(end_pre).squeeze(-1)
         logp = segment_log_softmax(torch.cat([edge_logit, end_logit]), torch.cat([src, real]), b * n)
         end = torch.zeros(b * n, dtype=logp.dtype, device=logp.device).index_put((real,), logp[len(src) :])
