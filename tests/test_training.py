@@ -164,3 +164,26 @@ def test_early_stopping_ends_the_run_and_a_resume_stays_stopped(caches, tmp_path
     assert {"event": "stopped", "epoch": 3, "best_epoch": 1} in events
     again = train(run, *caches, tmp_path / "run", resume=True)
     assert len(again.history) == 4
+
+
+def test_cosine_schedule_anneals_over_both_stages_and_step_runs_keep_their_digests():
+    from predzoo.training.trainer import _scheduler
+
+    run = RunConfig(pretrain_epochs=2, finetune_epochs=8, lr=1e-3, lr_schedule="cosine", lr_min_ratio=0.01)
+    opt = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=run.lr)
+    sched = _scheduler(run, opt)
+    rates = []
+    for _ in range(run.epochs):  # the rate each epoch trains at
+        rates.append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+    assert rates[0] == pytest.approx(1e-3)
+    assert all(a > b for a, b in zip(rates, rates[1:])), rates
+    # half a cosine from lr towards 1e-5 over the 10 epochs: epoch 5 sits at the midpoint
+    assert rates[5] == pytest.approx(1e-5 + (1e-3 - 1e-5) / 2)
+    assert rates[-1] < 0.05 * rates[0]
+    # the schedule is part of the digest, but step-decay runs keep the digests of before it existed
+    assert run.digest() != RunConfig(pretrain_epochs=2, finetune_epochs=8, lr=1e-3).digest()
+    assert RunConfig(lr_min_ratio=0.5).digest() == RunConfig().digest() == "9cbd5a86f572d5cd"
+    with pytest.raises(Exception, match="unknown lr_schedule 'linear'"):
+        RunConfig.from_dict({"lr_schedule": "linear"})

@@ -124,7 +124,8 @@ def check_training_args(args: argparse.Namespace) -> None:
         check_sumo_preset(args.preset)
     for flag in ("seeds", "jobs", "batch_size", "num_samples", "train_samples", "eval_samples"):
         check_at_least(f"--{flag.replace('_', '-')}", getattr(args, flag, None))
-    for flag in ("pretrain_epochs", "finetune_epochs", "patience"):  # 0: a stage skipped, no early stop
+    # 0: a stage skipped, no early stop, no step decay
+    for flag in ("pretrain_epochs", "finetune_epochs", "patience", "lr_step_epochs"):
         check_at_least(f"--{flag.replace('_', '-')}", getattr(args, flag, None), least=0)
     recipe = getattr(args, "recipe", None)
     if recipe is not None:
@@ -136,6 +137,11 @@ def check_training_args(args: argparse.Namespace) -> None:
         from predzoo.training.config import OPTIMIZERS
 
         check_choice("optimizer", optimizer, OPTIMIZERS)
+    schedule = getattr(args, "lr_schedule", None)
+    if schedule is not None:
+        from predzoo.training.config import LR_SCHEDULES
+
+        check_choice("lr schedule", schedule, LR_SCHEDULES)
 
 
 #: ``predzoo leaderboard --executor`` choices

@@ -63,6 +63,12 @@ def _common(p: argparse.ArgumentParser) -> None:
         help="optimiser settings on top of the budget: paper (Adam 1e-4) or reference (AdamW 1e-3, halved every 10 epochs)",
     )
     p.add_argument("--optimizer", default=None, help="adam (paper) or adamw_step (reference code)")
+    p.add_argument(
+        "--lr-schedule",
+        default=None,
+        help="step (lr halved every --lr-step-epochs; the reference's) or cosine (annealed to 1%% of lr)",
+    )
+    p.add_argument("--lr-step-epochs", type=int, default=None, help="epochs between halvings (0: constant)")
     add_sample_flags(p)
     p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:N (default cpu)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
@@ -107,7 +113,8 @@ def run_config_from_args(args: argparse.Namespace, seed: int | None = None) -> R
     fields["seed"] = args.seed if seed is None else seed
     if args.recipe is not None:
         fields.update(RECIPES[args.recipe])
-    for name in ("pretrain_epochs", "finetune_epochs", "patience", "batch_size", "lr", "optimizer"):
+    names = ("pretrain_epochs", "finetune_epochs", "patience", "batch_size", "lr", "optimizer")
+    for name in (*names, "lr_schedule", "lr_step_epochs"):
         value = getattr(args, name)
         if value is not None:
             fields[name] = value

@@ -16,6 +16,9 @@ from typing import Any
 from predzoo.errors import PluginError
 
 OPTIMIZERS = ("adam", "adamw_step")
+#: learning-rate schedules: ``step`` (lr × ``lr_gamma`` every ``lr_step_epochs``; none when that is 0)
+#: and ``cosine`` (lr annealed over the run's epochs to ``lr_min_ratio`` × lr, SGDR without restarts)
+LR_SCHEDULES = ("step", "cosine")
 #: named optimiser settings: the paper's (appendix A.6) and the public reference code's
 #: (nachiket92/PGP configs: AdamW, lr 1e-3, StepLR step 10, gamma 0.5).
 RECIPES: dict[str, dict[str, Any]] = {
@@ -41,6 +44,12 @@ class RunConfig:
     #: step decay (``adamw_step``; also applied to ``adam`` when ``lr_step_epochs`` > 0): lr × gamma every N epochs.
     lr_step_epochs: int = 0
     lr_gamma: float = 0.5
+    #: ``step`` (above) or ``cosine``: half a cosine from ``lr`` at the first epoch to
+    #: ``lr_min_ratio × lr`` after the last, over pre-training and fine-tuning together, stepped per
+    #: epoch. Neither the paper (constant 1e-4) nor the reference (step) uses it; it is the short
+    #: budgets' choice, so that their last epochs run at a small rate and the curves settle.
+    lr_schedule: str = "step"
+    lr_min_ratio: float = 0.01
     grad_clip: float = 10.0
     flip_prob: float = 0.5
     #: trajectory samples per target in training and at evaluation, for decoders that sample (0: the
@@ -98,6 +107,10 @@ class RunConfig:
             raise PluginError(
                 f"unknown optimizer {config.optimizer!r}; choose one of {', '.join(OPTIMIZERS)}"
             )
+        if config.lr_schedule not in LR_SCHEDULES:
+            raise PluginError(
+                f"unknown lr_schedule {config.lr_schedule!r}; choose one of {', '.join(LR_SCHEDULES)}"
+            )
         return config
 
     def digest(self) -> str:
@@ -105,4 +118,7 @@ class RunConfig:
         payload = {k: v for k, v in self.to_dict().items() if k != "num_workers"}
         if not self.patience:  # digests of runs without early stopping stay those of before it existed
             payload.pop("patience")
+        if self.lr_schedule == "step":  # ... and those of step-decay runs those of before cosine existed
+            payload.pop("lr_schedule")
+            payload.pop("lr_min_ratio")
         return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]

@@ -269,6 +269,10 @@ def _optimizer(run: RunConfig, model: nn.Module) -> torch.optim.Optimizer:
 def _scheduler(
     run: RunConfig, optimizer: torch.optim.Optimizer
 ) -> torch.optim.lr_scheduler.LRScheduler | None:
+    if run.lr_schedule == "cosine":
+        return torch.optim.lr_scheduler.CosineAnnealingLR(
+            optimizer, T_max=max(run.epochs, 1), eta_min=run.lr * run.lr_min_ratio
+        )
     step = run.lr_step_epochs or (10 if run.optimizer == "adamw_step" else 0)
     if step <= 0:
         return None
