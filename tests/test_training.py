@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import os
 import subprocess
 import sys
@@ -178,7 +179,7 @@ def test_cosine_schedule_anneals_over_both_stages_and_step_runs_keep_their_diges
         opt.step()
         sched.step()
     assert rates[0] == pytest.approx(1e-3)
-    assert all(a > b for a, b in zip(rates, rates[1:])), rates
+    assert all(a > b for a, b in itertools.pairwise(rates)), rates
     # half a cosine from lr towards 1e-5 over the 10 epochs: epoch 5 sits at the midpoint
     assert rates[5] == pytest.approx(1e-5 + (1e-3 - 1e-5) / 2)
     assert rates[-1] < 0.05 * rates[0]
