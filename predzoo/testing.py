@@ -157,12 +157,12 @@ def reference_kmeans(
     with torch.no_grad():
         x, w = kmeans._checked(x, k, weights)
         centres = kmeans.kmeans_plusplus(x, k, generator, w)
-        x_sq = (x * x).sum(-1)
+        x_sq, xt = (x * x).sum(-1), x.transpose(1, 2).contiguous()
         previous, comparable = None, False
         for _ in range(iters):
-            labels, dist = kmeans._assign(x, x_sq, centres)
+            labels, dist = kmeans._assign(xt, x_sq, centres)
             if previous is not None and comparable and torch.equal(labels, previous):
                 break
             centres, rows_comparable = kmeans._lloyd_update(x, labels, dist, k, centres, w)
             previous, comparable = labels, bool(rows_comparable.all())
-        return kmeans._result(x, x_sq, centres, k, w)
+        return kmeans._result(x, xt, x_sq, centres, k, w)

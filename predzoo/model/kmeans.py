@@ -44,12 +44,36 @@ class KMeansResult:
         return sq.sum((1, 2)) if self.weights is None else (sq.sum(-1) * self.weights).sum(-1)
 
 
-def _assign(x: Tensor, x_sq: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
-    """Nearest centre of each point and its squared distance: ``(B, S)`` labels and distances."""
+def _assign(xt: Tensor, x_sq: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
+    """Nearest centre of each point and its squared distance: ``(B, S)`` labels and distances.
+
+    :param xt: ``(B, D, S)`` the points, transposed and contiguous: the ``(B, K, S)`` score product is
+        then a wide one, twice as fast on the CPU as its ``(B, S, K)`` transpose with K = 10.
+    """
     # ||x||² is common to every centre, so the argmin needs only ||c||² − 2 x·c
-    score = torch.baddbmm((c * c).sum(-1).unsqueeze(1), x, c.transpose(1, 2), alpha=-2.0)  # (B, S, K)
-    best, labels = score.min(-1)
-    return labels, (best + x_sq).clamp_min(0.0)
+    score = torch.baddbmm((c * c).sum(-1).unsqueeze(-1), c, xt, alpha=-2.0)  # (B, K, S)
+    best, labels = first_min(score)
+    return labels, best.add_(x_sq).clamp_min_(0.0)
+
+
+def first_min(score: Tensor) -> tuple[Tensor, Tensor]:
+    """``score.min(1)`` of a ``(B, K, S)`` tensor for a small K: the minimum over K and the first index
+    that attains it, exactly (ties and all), for finite scores.
+
+    On the CPU ``min`` over a short middle dimension, and every comparison that writes a bool tensor,
+    run several times slower than plain float arithmetic; this pass over the K slices uses float
+    arithmetic only (2.7× faster at B = 32, K = 10, S = 1000, one thread). A slice moves a label only
+    where it is strictly smaller than the running minimum (``best − new > 0`` exactly then, as the
+    difference of two distinct finite floats is never zero), which is the first-index rule.
+    """
+    best = score[:, 0].clone()
+    labels = torch.zeros_like(best)
+    for j in range(1, score.shape[1]):
+        new = torch.minimum(best, score[:, j])
+        moved = torch.sub(best, new).sign_()  # 1 where slice j is strictly below the minimum so far
+        labels.addcmul_(moved, labels.neg().add_(j))  # labels += moved · (j − labels)
+        best = new
+    return best, labels.long()
 
 
 def _means(
@@ -75,16 +99,22 @@ def kmeans_plusplus(
     the first centre is drawn ∝ w and the candidates ∝ w·D², and the potential is Σ w·D², so a point of
     weight 0 is never a centre (unless a row has no weight at all: then it is plain k-means++).
     """
+    return _seed(x, x.transpose(1, 2).contiguous(), (x * x).sum(-1), k, generator, weights)
+
+
+def _seed(
+    x: Tensor, xt: Tensor, x_sq: Tensor, k: int, generator: torch.Generator | None, weights: Tensor | None
+) -> Tensor:
+    """:func:`kmeans_plusplus` given the transposed points ``xt`` (B, D, S) and their squared norms."""
     b, s, _ = x.shape
     w = torch.ones(b, s, dtype=x.dtype, device=x.device) if weights is None else weights.to(x.dtype)
     w = torch.where(w.sum(-1, keepdim=True) > 0, w, torch.ones_like(w))
     trials = 2 + int(math.log(k))
     rows = torch.arange(b, device=x.device)
-    x_sq = (x * x).sum(-1)
 
     def sq_dist(c: Tensor) -> Tensor:  # (B, L, S) squared distances to L centres per batch element
-        cross = torch.bmm(c, x.transpose(1, 2))
-        return (x_sq.unsqueeze(1) - 2.0 * cross + (c * c).sum(-1, keepdim=True)).clamp_min(0.0)
+        d = torch.baddbmm(x_sq.unsqueeze(1), c, xt, alpha=-2.0)
+        return d.add_((c * c).sum(-1, keepdim=True)).clamp_min_(0.0)
 
     first = sample_categorical(w, generator=generator)
     centres = [x[rows, first]]
@@ -129,16 +159,16 @@ def batched_kmeans(
         A row needs at least ``k`` points of positive weight for ``k`` non-empty clusters.
     """
     x, w = _checked(x, k, weights)
-    centres = kmeans_plusplus(x, k, generator, w)
     b = x.shape[0]
-    x_sq = (x * x).sum(-1)
+    x_sq, xt = (x * x).sum(-1), x.transpose(1, 2).contiguous()
+    centres = _seed(x, xt, x_sq, k, generator, w)
     done = centres.clone()  # final centres, filled in as rows settle
     rows = torch.arange(b, device=x.device)  # the rows still iterating
-    xs, xs_sq, ws, cs = x, x_sq, w, centres
+    xs, xts, xs_sq, ws, cs = x, xt, x_sq, w, centres
     previous: Tensor | None = None
     comparable = torch.zeros(b, dtype=torch.bool, device=x.device)  # previous labels are from these centres
     for _ in range(iters):
-        labels, dist = _assign(xs, xs_sq, cs)
+        labels, dist = _assign(xts, xs_sq, cs)
         if previous is not None:
             settled = comparable & (labels == previous).all(-1)
             n_settled = int(settled.sum())
@@ -149,13 +179,13 @@ def batched_kmeans(
             if 4 * n_settled >= len(rows):
                 done[rows[settled]] = cs[settled]
                 going = ~settled
-                rows, xs, xs_sq, cs = rows[going], xs[going], xs_sq[going], cs[going]
+                rows, xs, xts, xs_sq, cs = rows[going], xs[going], xts[going], xs_sq[going], cs[going]
                 ws = None if ws is None else ws[going]
                 labels, dist = labels[going], dist[going]
         cs, comparable = _lloyd_update(xs, labels, dist, k, cs, ws)
         previous = labels
     done[rows] = cs
-    return _result(x, x_sq, done, k, w)
+    return _result(x, xt, x_sq, done, k, w)
 
 
 def _checked(x: Tensor, k: int, weights: Tensor | None) -> tuple[Tensor, Tensor | None]:
@@ -184,9 +214,9 @@ def _lloyd_update(
     return centres, ~reseeded
 
 
-def _result(x: Tensor, x_sq: Tensor, centres: Tensor, k: int, w: Tensor | None) -> KMeansResult:
+def _result(x: Tensor, xt: Tensor, x_sq: Tensor, centres: Tensor, k: int, w: Tensor | None) -> KMeansResult:
     """Labels, means and counts of a final assignment to ``centres``."""
-    labels, _ = _assign(x, x_sq, centres)
+    labels, _ = _assign(xt, x_sq, centres)
     centres, counts = _means(x, labels, k, centres, w)
     return KMeansResult(
         labels=labels, centres=centres, counts=counts.long() if w is None else counts, points=x, weights=w
