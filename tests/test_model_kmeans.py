@@ -133,15 +133,3 @@ def test_too_few_points():
     with pytest.raises(ValueError, match="at least"):
         batched_kmeans(torch.randn(1, 3, 2), 5)
 
-
-@pytest.mark.parametrize("k", [1, 2, 10, 17])
-def test_first_min_is_torch_min_over_the_centres_ties_included(k):
-    g = torch.Generator().manual_seed(k)
-    random = torch.randn(4, k, 300, generator=g) * 50.0  # negative scores too
-    tied = torch.randint(-2, 3, (4, k, 300), generator=g).float()  # many exact ties
-    near = 1.0 + torch.randint(0, 3, (4, k, 300), generator=g).float() * torch.finfo(torch.float32).eps
-    for score in (random, tied, near, random.double()):
-        best, labels = kmeans_module.first_min(score)
-        want_best, want_labels = score.min(1)
-        assert torch.equal(best, want_best) and torch.equal(labels, want_labels)
-        assert labels.dtype == torch.int64

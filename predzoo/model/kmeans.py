@@ -52,28 +52,8 @@ def _assign(xt: Tensor, x_sq: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
     """
     # ||x||² is common to every centre, so the argmin needs only ||c||² − 2 x·c
     score = torch.baddbmm((c * c).sum(-1).unsqueeze(-1), c, xt, alpha=-2.0)  # (B, K, S)
-    best, labels = first_min(score)
+    best, labels = score.min(1)
     return labels, best.add_(x_sq).clamp_min_(0.0)
-
-
-def first_min(score: Tensor) -> tuple[Tensor, Tensor]:
-    """``score.min(1)`` of a ``(B, K, S)`` tensor for a small K: the minimum over K and the first index
-    that attains it, exactly (ties and all), for finite scores.
-
-    On the CPU ``min`` over a short middle dimension, and every comparison that writes a bool tensor,
-    run several times slower than plain float arithmetic; this pass over the K slices uses float
-    arithmetic only (2.7× faster at B = 32, K = 10, S = 1000, one thread). A slice moves a label only
-    where it is strictly smaller than the running minimum (``best − new > 0`` exactly then, as the
-    difference of two distinct finite floats is never zero), which is the first-index rule.
-    """
-    best = score[:, 0].clone()
-    labels = torch.zeros_like(best)
-    for j in range(1, score.shape[1]):
-        new = torch.minimum(best, score[:, j])
-        moved = torch.sub(best, new).sign_()  # 1 where slice j is strictly below the minimum so far
-        labels.addcmul_(moved, labels.neg().add_(j))  # labels += moved · (j − labels)
-        best = new
-    return best, labels.long()
 
 
 def _means(
