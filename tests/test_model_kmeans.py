@@ -132,4 +132,3 @@ def test_early_exit_after_reseeding_empty_clusters(monkeypatch):
 def test_too_few_points():
     with pytest.raises(ValueError, match="at least"):
         batched_kmeans(torch.randn(1, 3, 2), 5)
-
