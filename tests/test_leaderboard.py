@@ -49,6 +49,7 @@ from predzoo.leaderboard.view import LeaderboardView
 from predzoo.leaderboard_rows import LeaderboardRow
 from predzoo.machine import describe
 from predzoo.registry import load_presets
+from predzoo.training.config import RunConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = {
@@ -196,6 +197,9 @@ def test_tiny_leaderboard_writes_tables_equal_to_each_runs_metrics(full):
     for name in ("leaderboard.md", "runs.json", "findings.json", "registry.toml"):
         assert (out / name).is_file(), name
     assert (out / "plots" / "encoder_ablation.png").stat().st_size > 1000
+    schedule = RunConfig.from_dict(plan.runs[0].config).schedule_summary()
+    assert "- budget: `tiny` with " in (text := (out / "leaderboard.md").read_text())
+    assert f"({schedule})" in text and schedule.startswith("1 + 0 epochs"), schedule
     assert [r.name for r in records] == [
         "suc-pgp-seed0",
         "gat2-pgp-seed0",

@@ -188,3 +188,15 @@ def test_cosine_schedule_anneals_over_both_stages_and_step_runs_keep_their_diges
     assert RunConfig(lr_min_ratio=0.5).digest() == RunConfig().digest() == "9cbd5a86f572d5cd"
     with pytest.raises(Exception, match="unknown lr_schedule 'linear'"):
         RunConfig.from_dict({"lr_schedule": "linear"})
+
+
+def test_schedule_summary_names_epochs_rate_schedule_and_samples():
+    cosine = RunConfig(pretrain_epochs=8, finetune_epochs=22, lr=1e-3, lr_schedule="cosine")
+    assert cosine.schedule_summary() == "8 + 22 epochs, adam at 0.001, cosine to 1e-05, batch 32"
+    step = RunConfig(lr=1e-3, lr_step_epochs=10, train_samples=200, eval_samples=1000)
+    assert (
+        step.schedule_summary()
+        == "4 + 8 epochs, adam at 0.001, ×0.5 every 10 epochs, batch 32; 200 / 1000 samples"
+    )
+    assert "0.0001, constant" in RunConfig().schedule_summary()
+    assert "×0.5 every 10 epochs" in RunConfig(optimizer="adamw_step").schedule_summary()

@@ -55,6 +55,7 @@ from predzoo.leaderboard.runner import (
 )
 from predzoo.leaderboard.stats import HOLDS, INCONCLUSIVE, MIN_SEEDS, PerTarget, t_interval, verdict
 from predzoo.leaderboard.worker import write_json
+from predzoo.training.config import RunConfig
 from predzoo.training.trainer import SELECT_METRIC
 
 DIGITS = 3
@@ -321,9 +322,11 @@ def _settings(plan: Plan, shards: Sequence[str]) -> list[str]:
     if d.dataset != NUSCENES:
         data = f"{d.dataset} {data}"
     over = ", ".join(f"{k}={v}" for k, v in sorted(plan.overrides.items()))
+    configs = [r.config for r in plan.runs if r.config is not None]
+    schedule = f" ({RunConfig.from_dict(configs[0]).schedule_summary()})" if configs else ""
     lines = [
         f"- data: {data}",
-        f"- budget: `{plan.budget}`" + (f" with {over}" if over else ""),
+        f"- budget: `{plan.budget}`" + (f" with {over}" if over else "") + schedule,
         f"- seeds: {', '.join(map(str, plan.seeds))}",
         f"- device: {plan.device}; predzoo {__version__}",
     ]

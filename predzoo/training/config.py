@@ -86,6 +86,19 @@ class RunConfig:
             return False
         return last_epoch - max(best_epoch, self.pretrain_epochs - 1) >= self.patience
 
+    def schedule_summary(self) -> str:
+        """One line for reports: epochs, optimiser, learning-rate schedule and sample counts."""
+        if self.lr_schedule == "cosine":
+            rate = f"{self.lr:g}, cosine to {self.lr * self.lr_min_ratio:g}"
+        else:
+            step = self.lr_step_epochs or (10 if self.optimizer == "adamw_step" else 0)
+            rate = f"{self.lr:g}" + (f", ×{self.lr_gamma:g} every {step} epochs" if step else ", constant")
+        samples = f"; {self.train_samples} / {self.eval_samples} samples" if self.train_samples else ""
+        return (
+            f"{self.pretrain_epochs} + {self.finetune_epochs} epochs, {self.optimizer} at {rate}, "
+            f"batch {self.batch_size}{samples}"
+        )
+
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
