@@ -200,3 +200,21 @@ def test_schedule_summary_names_epochs_rate_schedule_and_samples():
     )
     assert "0.0001, constant" in RunConfig().schedule_summary()
     assert "×0.5 every 10 epochs" in RunConfig(optimizer="adamw_step").schedule_summary()
+
+
+def test_a_cosine_run_resumed_after_a_kill_follows_the_same_rates(caches, tmp_path):
+    run = RunConfig(**{**TINY.to_dict(), "lr": 1e-3, "lr_schedule": "cosine"})
+    full = train(run, *caches, tmp_path / "full")
+    rates = [h["lr"] for h in full.history]
+    assert all(a > b for a, b in itertools.pairwise([1e-3, *rates])), rates
+
+    def kill_after_first_epoch(event):
+        if event["event"] == "epoch" and event["epoch"] == 0:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(run, *caches, tmp_path / "killed", on_event=kill_after_first_epoch)
+    resumed = train(run, *caches, tmp_path / "killed", resume=True)
+    assert resumed.history == full.history
+    a, b = (load_checkpoint(tmp_path / d / LAST)["model"] for d in ("killed", "full"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
