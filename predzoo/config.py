@@ -14,7 +14,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 #: bump when the meaning of a cached field changes, so old caches rebuild.
-SCHEMA_VERSION = 2  # 2: ground-truth traversals walk the densified path, one out-edge per node
+SCHEMA_VERSION = 3  # 2: ground-truth traversals walk the densified path, one out-edge per node; 3: crops
+# keep whole nodes, proximal edges compare node directions
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,18 @@ class SceneConfig:
     #: proximal edges: nodes closer than this (metres) whose directions differ by less than the yaw threshold.
     proximal_dist: float = 4.0
     proximal_yaw: float = math.pi / 4
+    #: what the yaw threshold compares: ``"node"``, the two nodes' directions of motion (the circular mean
+    #: of their poses' yaws; the paper: "their directions of motion are within a yaw threshold", which
+    #: keeps crossing lanes in junctions apart; the reference does the same), or ``"pose"``, the two
+    #: poses found within ``proximal_dist`` (predzoo before 0.3, which joined 22 % of node pairs whose
+    #: directions differ by more than π/4 on SUMO-town, mostly connectors fanning out of one lane).
+    proximal_yaw_of: str = "node"
+    #: which lane poses a sample keeps: ``"node"``, every pose of each node with a pose inside the extent
+    #: (the reference's ``discard_poses_outside_extent``: a node at the edge stays whole, so fast targets
+    #: still see the lane they will drive on up to ~19 m past it), or ``"pose"``, only the poses inside
+    #: (predzoo before 0.3). The paper says "map elements within an area of [-50, 50] m laterally and
+    #: [-20, 80] m longitudinally", which either reads.
+    crop: str = "node"
     #: agent-node attention is restricted to agents whose current position is this close to a node's poses.
     agent_node_dist: float = 10.0
     #: ground-truth traversal: a point of the path is matched to the nearest centerline piece whose yaw
@@ -71,6 +84,14 @@ class SceneConfig:
         """Radius of a circle around the target that holds the whole extent."""
         x0, x1, y0, y1 = self.extent
         return math.hypot(max(abs(x0), abs(x1)), max(abs(y0), abs(y1)))
+
+    def __post_init__(self) -> None:
+        for name, value, choices in (
+            ("proximal_yaw_of", self.proximal_yaw_of, ("node", "pose")),
+            ("crop", self.crop, ("node", "pose")),
+        ):
+            if value not in choices:
+                raise ValueError(f"SceneConfig.{name} must be one of {', '.join(choices)}, got {value!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

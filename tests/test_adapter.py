@@ -378,3 +378,53 @@ def test_bad_dataroots_get_clear_errors(tmp_path, fixture_root):
     (broken / "maps" / "prediction" / "prediction_scenes.json").unlink()
     with pytest.raises(DatarootError, match=r"prediction_scenes\.json"):
         no_map.split_tokens("mini_train")
+
+
+def _fan_out_graph(proximal_yaw_of: str):
+    """One lane into a junction and three connectors out of its end: left, straight, right (quarter
+    circles of radius 12 and a 19 m straight), plus a parallel lane 3.2 m to its right (a lane change)."""
+    from predzoo.data.lane_graph import MapLaneGraph, centerline_poses
+
+    arc = np.linspace(0.0, np.pi / 2, 20)
+    lanes = {
+        "in": np.stack([np.zeros(21), np.linspace(-20.0, 0.0, 21)], 1),
+        "beside": np.stack([np.full(21, 3.2), np.linspace(-20.0, 0.0, 21)], 1),
+        "left": np.stack([-12.0 + 12.0 * np.cos(arc), 12.0 * np.sin(arc)], 1),
+        "straight": np.stack([np.zeros(20), np.linspace(0.0, 19.0, 20)], 1),
+        "right": np.stack([12.0 - 12.0 * np.cos(arc), 12.0 * np.sin(arc)], 1),
+    }
+    succ = {"in": ["left", "straight", "right"]}
+    config = SceneConfig(proximal_yaw_of=proximal_yaw_of)
+    graph = MapLaneGraph.from_centerlines(
+        "fan", {k: centerline_poses(v) for k, v in lanes.items()}, succ, [], [], config
+    )
+    lane_of = {int(n): graph.lane_tokens[graph.lane_of_node[n]] for n in range(len(graph.lane_of_node))}
+    return {(lane_of[u], lane_of[v]) for u, v in graph.prox.tolist()}
+
+
+def test_proximal_edges_compare_node_directions_so_diverging_connectors_stay_apart():
+    # paper §3: "their directions of motion are within a yaw threshold" keeps junction lanes apart
+    by_node = _fan_out_graph("node")
+    assert ("in", "beside") in by_node and ("beside", "in") in by_node  # the lane change stays
+    assert not {("left", "right"), ("left", "straight"), ("straight", "right")} & by_node
+    # the pose-by-pose test of predzoo < 0.3 joins the connectors through their common first poses
+    by_pose = _fan_out_graph("pose")
+    assert ("in", "beside") in by_pose and {("left", "straight"), ("straight", "right")} <= by_pose
+    with pytest.raises(ValueError, match="proximal_yaw_of"):
+        SceneConfig(proximal_yaw_of="lane")
+
+
+def test_a_node_at_the_edge_of_the_extent_is_kept_whole_or_cut_by_the_crop_setting(adapter, graph):
+    from predzoo.data.scene import AgentFrame, crop_graph
+
+    frame = AgentFrame(np.array([600.0, 440.0]), math.pi / 2)  # the far edge (y = 80) cuts the approaches
+    whole = crop_graph(graph, frame, SceneConfig())
+    cut = crop_graph(graph, frame, SceneConfig(crop="pose"))
+    np.testing.assert_array_equal(whole[2], cut[2])  # same nodes, same edges
+    assert whole[1].sum() > cut[1].sum()  # but whole nodes keep their poses beyond the edge
+    far = SceneConfig().extent[3]
+    assert whole[0][:, 1].max() > far + 5 and cut[0][:, 1].max() <= far + 1e-9
+    lengths = np.diff(graph.offsets)
+    assert set(whole[1].tolist()) <= set(lengths.tolist())  # every kept node has all its poses
+    with pytest.raises(ValueError, match="crop"):
+        SceneConfig(crop="box")

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from predzoo.data.batch import PROXIMAL, SUCCESSOR, collate, flip_horizontal
+from predzoo.geometry import wrap_angle
 from predzoo.schema import END
 from predzoo.testing import random_batch_samples
 
@@ -28,13 +29,16 @@ def test_collate_pads_to_the_batch_maximum(samples):
         assert batch.node_mask[i].sum() == s.num_nodes
         assert batch.node_pose_mask[i].sum() == s.node_poses.shape[0]
         assert batch.agent_mask[i].sum() == (s.agent_hist_mask.any(1)).sum()
-        # every real pose lands in its node's row, in order; padding stays zero
+        # every real pose lands in its node's row, in order, its yaw made relative to the target's heading
+        # (π/2 in the agent frame → 0); padding stays zero
         offsets = s.node_offsets()
         for n in range(s.num_nodes):
             k = s.node_lengths[n]
-            np.testing.assert_array_equal(
-                batch.node_feats[i, n, :k].numpy(), s.node_poses[offsets[n] : offsets[n + 1]]
-            )
+            want = s.node_poses[offsets[n] : offsets[n + 1]].copy()
+            want[:, 2] = wrap_angle(want[:, 2] - np.pi / 2)
+            np.testing.assert_allclose(batch.node_feats[i, n, :k].numpy(), want, atol=1e-6)
+            got = batch.node_feats[i, n, :k, 2].numpy()
+            assert ((got > -np.pi - 1e-6) & (got <= np.pi + 1e-6)).all()
             assert not batch.node_pose_mask[i, n, k:].any()
         assert not batch.node_feats[i, s.num_nodes :].any()
         assert not batch.agent_hist[i, s.num_agents :].any()

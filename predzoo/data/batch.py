@@ -15,7 +15,8 @@ target_hist_mask     (B, T) bool
 agent_hist           (B, A, T, 6) f32
 agent_hist_mask      (B, A, T) bool
 agent_mask           (B, A) bool        True for a real agent (some valid step)
-node_feats           (B, N, L, 5) f32
+node_feats           (B, N, L, 5) f32   x, y, yaw, on-stop-line, on-crosswalk; yaw *relative to the target's
+                                        heading* (0 ahead, counter-clockwise), see :func:`collate`
 node_pose_mask       (B, N, L) bool
 node_mask            (B, N) bool        True for a real node
 edge_index           (2, E) int64       successor and proximal edges, flat indices ``b * N + n``
@@ -39,6 +40,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 import torch
 
+from predzoo.geometry import wrap_angle
 from predzoo.schema import SceneSample
 
 SUCCESSOR, PROXIMAL = 0, 1
@@ -93,7 +95,13 @@ class Batch:
 
 
 def collate(samples: Sequence[SceneSample], max_poses: int = 20) -> Batch:
-    """Pad ``samples`` to the batch's largest agent, node and pose counts and build masks and edges."""
+    """Pad ``samples`` to the batch's largest agent, node and pose counts and build masks and edges.
+
+    A sample stores each lane pose's yaw in the agent frame (π/2 = the target's heading); the batch gives
+    the model that yaw relative to the heading, wrapped to (−π, π] (the reference's convention). So the
+    ±π jump of the input falls on lanes running against the target, never on a route it can take; in
+    the agent-frame convention it fell on lanes heading to the target's left, i.e. on left turns.
+    """
     if not samples:
         raise ValueError("collate() needs at least one sample")
     b = len(samples)
@@ -131,6 +139,7 @@ def collate(samples: Sequence[SceneSample], max_poses: int = 20) -> Batch:
             node_of_pose = np.repeat(np.arange(n), lengths)
             pose_in_node = np.arange(lengths.sum()) - np.repeat(s.node_offsets()[:-1], lengths)
             node_feats[i, node_of_pose, pose_in_node] = s.node_poses
+            node_feats[i, node_of_pose, pose_in_node, 2] = wrap_angle(s.node_poses[:, 2] - np.pi / 2)
             node_pose_mask[i, node_of_pose, pose_in_node] = True
         if s.agent_node_pairs.size:
             agent_node_mask[i, s.agent_node_pairs[:, 0], s.agent_node_pairs[:, 1]] = True

@@ -168,16 +168,24 @@ class MapLaneGraph:
 def _proximal_edges(
     xyyaw: np.ndarray, node_of_pose: np.ndarray, succ: np.ndarray, n: int, config: SceneConfig
 ) -> np.ndarray:
-    """Node pairs with some pose pair within ``proximal_dist`` and ``proximal_yaw``, minus successors."""
+    """Node pairs closer than ``proximal_dist`` (some pose pair) whose directions of motion differ by less
+    than ``proximal_yaw``, minus successors; both directions, sorted.
+
+    The directions compared are the nodes' (``config.proximal_yaw_of == "node"``: the circular mean of
+    each node's pose yaws, paper §3) or those of the two close poses (``"pose"``).
+    """
     if xyyaw.shape[0] < 2:
         return np.zeros((0, 2), np.int64)
     pairs = cKDTree(xyyaw[:, :2]).query_pairs(config.proximal_dist, output_type="ndarray")
     if pairs.size == 0:
         return np.zeros((0, 2), np.int64)
-    dyaw = np.abs(wrap_angle(xyyaw[pairs[:, 0], 2] - xyyaw[pairs[:, 1], 2]))
-    pairs = pairs[dyaw < config.proximal_yaw]
     u, v = node_of_pose[pairs[:, 0]], node_of_pose[pairs[:, 1]]
-    keep = u != v
+    if config.proximal_yaw_of == "pose":
+        yaw_u, yaw_v = xyyaw[pairs[:, 0], 2], xyyaw[pairs[:, 1], 2]
+    else:
+        direction = node_directions(xyyaw[:, 2], node_of_pose, n)
+        yaw_u, yaw_v = direction[u], direction[v]
+    keep = (u != v) & (np.abs(wrap_angle(yaw_u - yaw_v)) < config.proximal_yaw)
     nodes = np.unique(np.stack([np.minimum(u, v), np.maximum(u, v)], axis=1)[keep], axis=0)
     if succ.size:
         key = nodes[:, 0] * n + nodes[:, 1]
@@ -185,3 +193,10 @@ def _proximal_edges(
         nodes = nodes[~np.isin(key, succ_key)]
     both = np.concatenate([nodes, nodes[:, ::-1]])
     return both[np.lexsort((both[:, 1], both[:, 0]))].astype(np.int64)
+
+
+def node_directions(yaw: np.ndarray, node_of_pose: np.ndarray, n: int) -> np.ndarray:
+    """``(n,)`` each node's direction of motion: the circular mean of its poses' yaws (radians)."""
+    s = np.bincount(node_of_pose, weights=np.sin(yaw), minlength=n)
+    c = np.bincount(node_of_pose, weights=np.cos(yaw), minlength=n)
+    return np.arctan2(s, c)

@@ -147,7 +147,10 @@ def assemble_sample(
 def crop_graph(
     graph: MapLaneGraph, frame: AgentFrame, cfg: SceneConfig
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Nodes with poses inside the extent, in the agent frame, and the edges among them."""
+    """Nodes with poses inside the extent, in the agent frame, and the edges among them.
+
+    A node keeps all its poses (``cfg.crop == "node"``) or only those inside the extent (``"pose"``).
+    """
     x0, x1, y0, y1 = cfg.extent
     corners = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]]) @ frame.rot + frame.origin_xy
     cand = graph.nodes_near(shapely.Polygon(corners))
@@ -175,7 +178,11 @@ def crop_graph(
         e = local[edges]
         return e[(e >= 0).all(axis=1)]
 
-    return poses[inside], kept_counts[keep].astype(np.int64), induced(graph.succ), induced(graph.prox)
+    if cfg.crop == "node":
+        poses, kept_counts = poses[keep[node_of_pose]], counts
+    else:
+        poses = poses[inside]
+    return poses, kept_counts[keep].astype(np.int64), induced(graph.succ), induced(graph.prox)
 
 
 def start_nodes(node_poses: np.ndarray, node_of_pose: np.ndarray, cfg: SceneConfig) -> np.ndarray:
