@@ -65,6 +65,18 @@ def sample(adapter):
     return s, notes
 
 
+@pytest.fixture(scope="module")
+def pose_rules_sample(root):
+    """The sample under predzoo < 0.3's crop and proximal rules (poses cut at the extent, proximal
+    edges by pose pairs), which the hand-computed graph below was worked out for."""
+    import dataclasses
+
+    scene = dataclasses.replace(AV2Adapter.default_scene(), crop="pose", proximal_yaw_of="pose")
+    s, notes = AV2Adapter(root, scene=scene).build("val/fixture-val-0")
+    s.validate()
+    return s, notes
+
+
 def test_registered_with_its_own_time_base():
     from predzoo.registry import get_dataset_cls, list_datasets
 
@@ -80,8 +92,8 @@ def test_splits_hold_out_train_val_from_train(adapter, root):
     assert "val/fixture-val-1" in adapter.split_tokens("val")
 
 
-def test_lane_nodes_edges_and_flags_match_the_hand_computed_graph(sample):
-    s, _ = sample
+def test_lane_nodes_edges_and_flags_match_the_hand_computed_graph(pose_rules_sample):
+    s, _ = pose_rules_sample
     assert s.node_lengths.tolist() == [2, 14, 13, 16, 15, 13, 12, 16, 15, 2, 14, 13]
     assert s.succ_edges.tolist() == [
         [0, 1],
@@ -105,6 +117,20 @@ def test_lane_nodes_edges_and_flags_match_the_hand_computed_graph(sample):
     np.testing.assert_allclose(lane1[:, 0], 0.0, atol=1e-4)
     np.testing.assert_allclose(lane1[:, 1], np.arange(-20, 9), atol=1e-4)
     np.testing.assert_allclose(lane1[:, 2], math.pi / 2, atol=1e-5)
+
+
+def test_default_rules_keep_edge_nodes_whole_and_drop_proximal_edges_across_directions(
+    sample, pose_rules_sample
+):
+    s, old = sample[0], pose_rules_sample[0]
+    # the same nodes and successors; the two nodes the extent cut (2 poses each) are whole again
+    assert s.succ_edges.tolist() == old.succ_edges.tolist()
+    assert s.node_lengths.tolist() == [14, 14, 13, 16, 15, 13, 12, 16, 15, 14, 14, 13]
+    kept = s.node_lengths == old.node_lengths
+    assert kept.sum() == 10
+    # node-direction proximal edges are a subset of the pose-pair ones, and symmetric
+    prox, old_prox = ({tuple(e) for e in x.prox_edges.tolist()} for x in (s, old))
+    assert prox <= old_prox and all((v, u) in prox for u, v in prox)
 
 
 def test_traversal_takes_the_turn(sample):
