@@ -164,3 +164,32 @@ def test_decoder_option_flags_read_json_values():
     }
     with pytest.raises(PredzooError, match="NAME=VALUE"):
         decoder_options(["lane_filter_dist"])
+
+
+def test_reference_clustering_finds_clusters_on_every_third_point_and_averages_all_points():
+    # two groups at one speed that split only at their last two points (5.5 and 6 s): the reference's
+    # points (0.5, 2, 3.5, 5 s) cannot tell them apart, all 12 points can
+    g = torch.Generator().manual_seed(0)
+    t = torch.arange(1, 13, dtype=torch.float32) * 0.5
+    samples = torch.stack([torch.zeros(200, 12), 4.0 * t.expand(200, 12)], -1)
+    samples = samples + 0.05 * torch.randn(200, 12, 2, generator=g)
+    samples[100:, 10:, 0] += torch.tensor([6.0, 12.0])
+    samples = samples[None]
+    full = Clusterer(SamplingConfig(num_modes=2, eval_samples=200)).eval()
+    ref = Clusterer(SamplingConfig(num_modes=2, eval_samples=200, clustering="reference")).eval()
+    split = full.summarise(samples, torch.Generator().manual_seed(0))
+    assert sorted(split.aux["mode_counts"][0].tolist()) == [100, 100]
+    merged = ref.summarise(samples, torch.Generator().manual_seed(0))
+    labels = merged.aux["sample_modes"][0]
+    # a mode is the mean over all 12 points of the samples assigned to it
+    for m in range(2):
+        members = samples[0, labels == m]
+        if len(members):
+            torch.testing.assert_close(merged.traj[0, m], members.mean(0))
+    group = torch.arange(200) >= 100
+    assert not torch.equal(labels == 0, group) and not torch.equal(labels == 1, group)  # blind to it
+    assert torch.equal(split.aux["sample_modes"][0] == split.aux["sample_modes"][0][-1], group)
+    again = ref.summarise(samples, torch.Generator().manual_seed(0))
+    assert torch.equal(again.traj, merged.traj)
+    with pytest.raises(ValueError, match="clustering"):
+        SamplingConfig(clustering="sklearn")

@@ -132,3 +132,19 @@ def test_early_exit_after_reseeding_empty_clusters(monkeypatch):
 def test_too_few_points():
     with pytest.raises(ValueError, match="at least"):
         batched_kmeans(torch.randn(1, 3, 2), 5)
+
+
+def test_random_initial_centres_are_distinct_points_of_positive_weight_and_seeded():
+    x = torch.randn(4, 50, 3, generator=torch.Generator().manual_seed(0))
+    w = torch.ones(4, 50)
+    w[:, :30] = 0.0  # only the last 20 points may be drawn
+    c = kmeans_module.random_centres(x, 10, torch.Generator().manual_seed(1), w)
+    again = kmeans_module.random_centres(x, 10, torch.Generator().manual_seed(1), w)
+    assert torch.equal(c, again)
+    for b in range(4):
+        rows = [int((x[b] == c[b, j]).all(-1).nonzero()) for j in range(10)]
+        assert len(set(rows)) == 10 and min(rows) >= 30
+    result = batched_kmeans(x, 5, 20, torch.Generator().manual_seed(2), init="random")
+    assert result.counts.sum(-1).tolist() == [50] * 4
+    with pytest.raises(ValueError, match="init"):
+        batched_kmeans(x, 5, 20, init="forgy")

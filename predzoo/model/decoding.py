@@ -50,7 +50,7 @@ from torch import Tensor
 
 from predzoo.errors import PluginError
 from predzoo.model.base import Decoder
-from predzoo.model.kmeans import batched_kmeans, cluster_means
+from predzoo.model.kmeans import KMeansResult, batched_kmeans, cluster_means
 from predzoo.model.layers import random_like
 from predzoo.model.types import EncoderOutput, Prediction, Targets
 
@@ -74,6 +74,12 @@ class SamplingConfig:
     #: mode probabilities and order: ``"size"`` (cluster size / S, ties broken by spread, then index;
     #: predzoo's reading of the paper) or ``"ward"`` (the reference's Ward-criterion ranks, 1/rank scores).
     ranking: Literal["size", "ward"] = "size"
+    #: how the samples are clustered: ``"full"``, k-means++ seeding on all F points (the paper says only
+    #: "K-means"; predzoo's default), or ``"reference"``, the reference's ``cluster_traj``: random
+    #: initial centres (K distinct samples) and every third point only (0.5, 2, 3.5, 5 s at 2 Hz), so
+    #: the far points, where samples spread most, do not drive the assignment. Either way a mode is the
+    #: mean of its samples over all F points.
+    clustering: Literal["full", "reference"] = "full"
     #: in eval mode, leave out of the K-means the samples with a point farther than this many metres
     #: from every lane pose of the input graph (``None``: cluster every sample, as the paper and the
     #: reference do). See the module docstring.
@@ -90,6 +96,16 @@ class SamplingConfig:
             raise ValueError(f"lane_filter_dist ({self.lane_filter_dist}) must be > 0 m, or None for off")
         if not 0 < self.lane_filter_min_keep <= 1:
             raise ValueError(f"lane_filter_min_keep ({self.lane_filter_min_keep}) must be in (0, 1]")
+        if self.clustering not in ("full", "reference"):
+            raise ValueError(f"clustering must be 'full' or 'reference', got {self.clustering!r}")
+
+
+def nearest_members(km: KMeansResult, samples: Tensor) -> Tensor:
+    """``(B, K, D)`` for each cluster, the sample (of ``samples`` (B, S, D)) whose clustered point lies
+    nearest its centre: what an empty cluster shows when clustering ran on a subset of the points."""
+    d = torch.cdist(km.centres, km.points)  # (B, K, S)
+    nearest = d.argmin(-1)
+    return samples.gather(1, nearest[..., None].expand(-1, -1, samples.shape[-1]))
 
 
 def displacement(traj: Tensor, future: Tensor) -> Tensor:
@@ -129,8 +145,20 @@ class SamplingDecoder(Decoder):
         flat = samples.reshape(b, s, f * 2)
         keep = self.lane_filter(samples, enc)
         weights = None if keep is None else keep.to(flat.dtype)
-        km = batched_kmeans(flat, k, self.config.kmeans_iters, generator, weights)
-        centres, counts = cluster_means(flat, km.labels, k, km.centres, weights)
+        if getattr(self.config, "clustering", "full") == "reference":
+            km = batched_kmeans(
+                samples[:, :, ::3].reshape(b, s, -1),
+                k,
+                self.config.kmeans_iters,
+                generator,
+                weights,
+                "random",
+            )
+            fallback = nearest_members(km, flat)
+        else:
+            km = batched_kmeans(flat, k, self.config.kmeans_iters, generator, weights)
+            fallback = km.centres
+        centres, counts = cluster_means(flat, km.labels, k, fallback, weights)
         if getattr(self.config, "ranking", "size") == "ward":
             rank = ward_ranks(counts.detach(), centres.detach())
             order = rank.argsort(dim=-1)

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from predzoo.model.layers import sample_categorical
+from predzoo.model.layers import random_like, sample_categorical
 
 
 @dataclass
@@ -82,6 +82,35 @@ def kmeans_plusplus(
     return _seed(x, x.transpose(1, 2).contiguous(), (x * x).sum(-1), k, generator, weights)
 
 
+def random_centres(
+    x: Tensor, k: int, generator: torch.Generator | None = None, weights: Tensor | None = None
+) -> Tensor:
+    """``(B, K, D)`` K distinct points per row drawn uniformly (among those of positive weight, while a
+    row has K of them), scikit-learn's ``init="random"``."""
+    b, s, _ = x.shape
+    keys = random_like("uniform", (b, s), x, generator)
+    if weights is not None:
+        keys = torch.where(weights > 0, keys, keys - 2.0)  # zero weight: drawn last
+    chosen = keys.topk(k, dim=-1).indices
+    return x.gather(1, chosen[..., None].expand(-1, -1, x.shape[-1]))
+
+
+def initial_centres(
+    x: Tensor,
+    xt: Tensor,
+    x_sq: Tensor,
+    k: int,
+    generator: torch.Generator | None,
+    weights: Tensor | None,
+    init: str,
+) -> Tensor:
+    if init == "random":
+        return random_centres(x, k, generator, weights)
+    if init != "k-means++":
+        raise ValueError(f"batched_kmeans: init must be 'k-means++' or 'random', got {init!r}")
+    return _seed(x, xt, x_sq, k, generator, weights)
+
+
 def _seed(
     x: Tensor, xt: Tensor, x_sq: Tensor, k: int, generator: torch.Generator | None, weights: Tensor | None
 ) -> Tensor:
@@ -119,6 +148,7 @@ def batched_kmeans(
     iters: int = 20,
     generator: torch.Generator | None = None,
     weights: Tensor | None = None,
+    init: str = "k-means++",
 ) -> KMeansResult:
     """Cluster each batch element's points into ``k`` groups.
 
@@ -137,11 +167,13 @@ def batched_kmeans(
     :param generator: source of the seeding draws, for reproducible clusters.
     :param weights: ``(B, S)`` non-negative point weights (``None``: all 1); see the module docstring.
         A row needs at least ``k`` points of positive weight for ``k`` non-empty clusters.
+    :param init: ``"k-means++"`` (:func:`kmeans_plusplus`) or ``"random"`` (:func:`random_centres`,
+        scikit-learn's ``init="random"``, which the reference uses).
     """
     x, w = _checked(x, k, weights)
     b = x.shape[0]
     x_sq, xt = (x * x).sum(-1), x.transpose(1, 2).contiguous()
-    centres = _seed(x, xt, x_sq, k, generator, w)
+    centres = initial_centres(x, xt, x_sq, k, generator, w, init)
     done = centres.clone()  # final centres, filled in as rows settle
     rows = torch.arange(b, device=x.device)  # the rows still iterating
     xs, xts, xs_sq, ws, cs = x, xt, x_sq, w, centres
