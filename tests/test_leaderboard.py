@@ -773,3 +773,15 @@ def test_a_silent_worker_death_is_reported_as_such_not_with_an_earlier_attempts_
         fh.write("Traceback (most recent call last):\n  File x\nRuntimeError: new\n")
     assert _tail(log) == "Traceback (most recent call last): |   File x | RuntimeError: new"
     assert _tail(tmp_path / "missing.log") == "(no log)"
+
+
+def test_run_keys_change_with_the_scene_config_of_the_caches(tmp_path, monkeypatch):
+    import predzoo.data.cache as cache
+    from predzoo.config import SceneConfig
+
+    data = DataSpec(str(tmp_path), "v1.0-trainval", "train", "train_val", "val", "quick")
+    before = build_plan(data, tables=["decoder"], budget="tiny", registry=ROOT / "registry.toml")
+    monkeypatch.setattr(cache, "default_scene", lambda dataset="nuscenes": SceneConfig(crop="pose"))
+    after = build_plan(data, tables=["decoder"], budget="tiny", registry=ROOT / "registry.toml")
+    pairs = list(zip(before.runs, after.runs, strict=True))
+    assert pairs and all(a.digest == b.digest and a.key != b.key for a, b in pairs if a.config)

@@ -412,6 +412,9 @@ def resolve_run(
             "encoder": dataclasses.asdict(enc.config),
             "decoder": {"plugin": dec.plugin, "options": dec.options},
             "data": data.key,
+            # the caches' scene config (schema included): a run trained on samples built another way
+            # is another run, never reused
+            "scene": default_scene(data.dataset).digest(),
         }
     )
     return Run(encoder, decoder, seed, key, config.to_dict(), None, digest, provenance)
