@@ -166,3 +166,21 @@ def test_cli_reports_a_missing_dataroot_in_one_line(tmp_path, capsys):
     )
     assert code == 1
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_a_prepare_deletes_the_half_written_shards_of_killed_writers_only(tmp_path, fixture_root, adapter):
+    import subprocess
+    import sys
+
+    out = tmp_path / "c"
+    out.mkdir()
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True
+    )
+    stale = out / f".shard-00000.bin.tmp{int(dead.stdout)}"  # a writer killed mid-shard
+    live = out / ".shard-00001.bin.tmp1"  # one whose writer (pid 1) is alive
+    stale.write_bytes(b"x" * 1000)
+    live.write_bytes(b"y")
+    prepare(fixture_root, VERSION, "mini_train", out, shard_size=32, adapter=adapter)
+    assert not stale.exists() and live.exists()
+    assert len(CacheDataset(out)) > 0

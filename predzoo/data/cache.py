@@ -216,8 +216,31 @@ def prepare(
     manifest["complete"] = True
     manifest["samples"] = summary.written
     _write_manifest(out, manifest)
+    remove_stale_temporaries(out)
     summary.seconds = time.perf_counter() - t0
     return summary
+
+
+def remove_stale_temporaries(out: Path) -> list[Path]:
+    """Delete the half-written shards (``.shard-N.bin.tmp<pid>``) that killed writers left in ``out``;
+    a live process's file is left alone. Returns what was deleted."""
+    removed = []
+    for tmp in out.glob(".shard-*.bin.tmp*"):
+        pid = tmp.name.rsplit(".tmp", 1)[-1]
+        if pid.isdigit() and not _alive(int(pid)):
+            tmp.unlink(missing_ok=True)
+            removed.append(tmp)
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
 
 
 def _count(summary: PrepareSummary, entry: dict) -> None:
