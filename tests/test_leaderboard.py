@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from rich.console import Console
 
 from predzoo.cli import main
@@ -489,7 +490,9 @@ def test_a_killed_leaderboard_resumes_and_trains_only_what_had_not_finished(
         "--out",
         str(out),
     ]
-    args += ["--pretrain-epochs", "1", "--finetune-epochs", "1", "--num-samples", "40"]
+    # three fine-tuning epochs: the kill lands after the second run's first epoch, and three more epochs
+    # and its scoring leave a margin of seconds before it could finish, even on a loaded machine
+    args += ["--pretrain-epochs", "1", "--finetune-epochs", "3", "--num-samples", "40"]
     args += ["--train-limit", "48", "--val-limit", "32", "--batch-size", "16", "--jobs", "1"]
     proc = subprocess.Popen(
         [sys.executable, "-m", "predzoo", *args],
@@ -502,8 +505,8 @@ def test_a_killed_leaderboard_resumes_and_trains_only_what_had_not_finished(
         deadline = time.monotonic() + 150
         while time.monotonic() < deadline and proc.poll() is None:
             first = list(out.glob("runs/suc-pgp-seed0-*/metrics.json"))
-            second = list(out.glob("runs/gat2-pgp-seed0-*/last.pt"))
-            if first and second:
+            second = list(out.glob("runs/gat2-pgp-seed0-*/log.jsonl"))  # written after its last.pt
+            if first and second and second[0].stat().st_size:
                 break
             time.sleep(0.02)
         os.killpg(proc.pid, signal.SIGKILL)  # the leaderboard and its workers, mid-run, no cleanup
@@ -525,7 +528,10 @@ def test_a_killed_leaderboard_resumes_and_trains_only_what_had_not_finished(
     assert status["state"] == "done" and status["attempts"] == 2
     log = (second_dir / "log.jsonl").read_text()
     assert log.startswith(second_log), "the killed run continued from its last.pt, not from scratch"
-    assert [json.loads(line)["epoch"] for line in log.splitlines()] == [0, 1]
+    epochs = [json.loads(line)["epoch"] for line in log.splitlines()]
+    assert epochs[0] == 0 and epochs[-1] == 3 and epochs == sorted(epochs), epochs
+    history = torch.load(second_dir / "last.pt", weights_only=False)["history"]
+    assert [h["epoch"] for h in history] == [0, 1, 2, 3]
     stored = {r["folder"]: r for r in json.loads((out / "runs.json").read_text())["runs"]}
     assert stored[first_dir.name]["reused"] and not stored[second_dir.name]["reused"]
 
