@@ -10,11 +10,13 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import warnings
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from predzoo.data.batch import NODE_YAW
 from predzoo.errors import PredzooError
 from predzoo.model.decoding import SamplingConfig
 from predzoo.model.predictor import Predictor
@@ -43,6 +45,7 @@ def load_checkpoint(path: str | Path, run: RunConfig | None = None) -> dict[str,
         raise PredzooError(f"checkpoint {path} cannot be read ({exc.__class__.__name__}: {exc})") from exc
     if not isinstance(ckpt, dict) or "model" not in ckpt or "run" not in ckpt:
         raise PredzooError(f"{path} is not a predzoo checkpoint")
+    check_node_yaw(ckpt, path)
     if run is not None and ckpt["run"] != run.to_dict():
         # through from_dict, so a field added since the checkpoint was written counts at its default
         theirs = RunConfig.from_dict(ckpt["run"])
@@ -53,6 +56,26 @@ def load_checkpoint(path: str | Path, run: RunConfig | None = None) -> dict[str,
                 f"checkpoint {path} belongs to another run ({theirs.encoder}+{theirs.decoder}); differing: {', '.join(diff)}"
             )
     return ckpt
+
+
+def check_node_yaw(ckpt: dict[str, Any], path: Path) -> None:
+    """Refuse a checkpoint trained on another lane-yaw convention than :func:`~predzoo.data.batch.collate`
+    gives; warn on one that predates the marker (written before 17 December 2026: such a model read lane
+    yaw in the agent frame, π/2 ahead, and its predictions here would be off unless it was trained by
+    the code that introduced the relative yaw)."""
+    theirs = ckpt.get("node_yaw")
+    if theirs is None:
+        warnings.warn(
+            f"checkpoint {path} records no lane-yaw convention: if it was trained before 17 December 2026"
+            f" its encoder read lane yaw in the agent frame, while this predzoo feeds it relative to the"
+            f" target's heading ({NODE_YAW!r}); retrain it, or add node_yaw={NODE_YAW!r} to it if it was"
+            " trained on the relative yaw",
+            stacklevel=3,
+        )
+    elif theirs != NODE_YAW:
+        raise PredzooError(
+            f"checkpoint {path} was trained on lane yaw {theirs!r}, this predzoo feeds {NODE_YAW!r}: retrain it"
+        )
 
 
 #: the decoders' default output length (6 s at 2 Hz); a run stores ``future_steps`` only when it differs,

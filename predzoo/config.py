@@ -37,13 +37,13 @@ class SceneConfig:
     #: what the yaw threshold compares: ``"node"``, the two nodes' directions of motion (the circular mean
     #: of their poses' yaws; the paper: "their directions of motion are within a yaw threshold", which
     #: keeps crossing lanes in junctions apart; the reference does the same), or ``"pose"``, the two
-    #: poses found within ``proximal_dist`` (predzoo before 0.3, which joined 22 % of node pairs whose
+    #: poses found within ``proximal_dist`` (predzoo's caches before schema 3, which joined 22 % of node pairs whose
     #: directions differ by more than π/4 on SUMO-town, mostly connectors fanning out of one lane).
     proximal_yaw_of: str = "node"
     #: which lane poses a sample keeps: ``"node"``, every pose of each node with a pose inside the extent
     #: (the reference's ``discard_poses_outside_extent``: a node at the edge stays whole, so fast targets
     #: still see the lane they will drive on up to ~19 m past it), or ``"pose"``, only the poses inside
-    #: (predzoo before 0.3). The paper says "map elements within an area of [-50, 50] m laterally and
+    #: (caches before schema 3). The paper says "map elements within an area of [-50, 50] m laterally and
     #: [-20, 80] m longitudinally", which either reads.
     crop: str = "node"
     #: agent-node attention is restricted to agents whose current position is this close to a node's poses.

@@ -407,7 +407,7 @@ def test_proximal_edges_compare_node_directions_so_diverging_connectors_stay_apa
     by_node = _fan_out_graph("node")
     assert ("in", "beside") in by_node and ("beside", "in") in by_node  # the lane change stays
     assert not {("left", "right"), ("left", "straight"), ("straight", "right")} & by_node
-    # the pose-by-pose test of predzoo < 0.3 joins the connectors through their common first poses
+    # the pose-by-pose test of the caches before schema 3 joins the connectors through their common first poses
     by_pose = _fan_out_graph("pose")
     assert ("in", "beside") in by_pose and {("left", "straight"), ("straight", "right")} <= by_pose
     with pytest.raises(ValueError, match="proximal_yaw_of"):

@@ -67,7 +67,7 @@ def sample(adapter):
 
 @pytest.fixture(scope="module")
 def pose_rules_sample(root):
-    """The sample under predzoo < 0.3's crop and proximal rules (poses cut at the extent, proximal
+    """The sample under the crop and proximal rules of the caches before schema 3 (poses cut at the extent, proximal
     edges by pose pairs), which the hand-computed graph below was worked out for."""
     import dataclasses
 
@@ -119,7 +119,7 @@ def test_lane_nodes_edges_and_flags_match_the_hand_computed_graph(pose_rules_sam
     np.testing.assert_allclose(lane1[:, 2], math.pi / 2, atol=1e-5)
 
 
-def test_default_rules_keep_edge_nodes_whole_and_drop_proximal_edges_across_directions(
+def test_default_rules_keep_edge_nodes_whole_and_proximal_edges_within_the_pose_rules(
     sample, pose_rules_sample
 ):
     s, old = sample[0], pose_rules_sample[0]
@@ -128,7 +128,7 @@ def test_default_rules_keep_edge_nodes_whole_and_drop_proximal_edges_across_dire
     assert s.node_lengths.tolist() == [14, 14, 13, 16, 15, 13, 12, 16, 15, 14, 14, 13]
     kept = s.node_lengths == old.node_lengths
     assert kept.sum() == 10
-    # node-direction proximal edges are a subset of the pose-pair ones, and symmetric
+    # node-direction proximal edges are a subset of the pose-pair ones (equal on this fixture), symmetric
     prox, old_prox = ({tuple(e) for e in x.prox_edges.tolist()} for x in (s, old))
     assert prox <= old_prox and all((v, u) in prox for u, v in prox)
 

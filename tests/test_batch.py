@@ -91,3 +91,16 @@ def test_flip_mirrors_positions_headings_and_yaw_rates(samples):
     np.testing.assert_allclose(mirrored, heading * [-1, 1], atol=1e-5)
     np.testing.assert_array_equal(flip_horizontal(f).node_poses[:, :2], s.node_poses[:, :2])
     assert f.succ_edges is s.succ_edges  # the graph itself is unchanged
+
+
+def test_a_flipped_sample_gives_the_negated_relative_lane_yaw(samples):
+    from predzoo.data.batch import flip_horizontal
+
+    s = samples[0]
+    plain, flipped = collate([s]), collate([flip_horizontal(s)])
+    mask = plain.node_pose_mask[0]
+    yaw, mirrored = plain.node_feats[0, ..., 2][mask], flipped.node_feats[0, ..., 2][mask]
+    # mirrored about the heading: relative yaw changes sign (up to the wrap at ±π)
+    assert torch.allclose(
+        torch.remainder(yaw + mirrored + np.pi, 2 * np.pi) - np.pi, torch.zeros_like(yaw), atol=1e-5
+    )

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import time
 
 import numpy as np
 import pytest
@@ -169,18 +171,28 @@ def test_cli_reports_a_missing_dataroot_in_one_line(tmp_path, capsys):
 
 
 def test_a_prepare_deletes_the_half_written_shards_of_killed_writers_only(tmp_path, fixture_root, adapter):
+    import socket
     import subprocess
     import sys
+
+    from predzoo.data.cache import STALE_TEMPORARY_SECONDS
 
     out = tmp_path / "c"
     out.mkdir()
     dead = subprocess.run(
         [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True
     )
-    stale = out / f".shard-00000.bin.tmp{int(dead.stdout)}"  # a writer killed mid-shard
-    live = out / ".shard-00001.bin.tmp1"  # one whose writer (pid 1) is alive
-    stale.write_bytes(b"x" * 1000)
-    live.write_bytes(b"y")
+    host = socket.gethostname()
+    stale = out / f".shard-00000.bin.tmp{host}-{int(dead.stdout)}"  # a writer of this host, killed
+    live = out / f".shard-00001.bin.tmp{host}-1"  # one whose writer (pid 1) is alive
+    elsewhere = out / ".shard-00002.bin.tmpother-host-4000000"  # another host's, on a shared disk
+    old_style = out / f".shard-00003.bin.tmp{int(dead.stdout)}"  # written before temporaries named hosts
+    ancient = out / ".shard-00004.bin.tmpother-host-4000001"
+    for f in (stale, live, elsewhere, old_style, ancient):
+        f.write_bytes(b"x" * 100)
+    past = time.time() - STALE_TEMPORARY_SECONDS - 60
+    os.utime(ancient, (past, past))
     prepare(fixture_root, VERSION, "mini_train", out, shard_size=32, adapter=adapter)
-    assert not stale.exists() and live.exists()
+    assert not stale.exists() and not ancient.exists()
+    assert live.exists() and elsewhere.exists() and old_style.exists()
     assert len(CacheDataset(out)) > 0

@@ -193,3 +193,17 @@ def test_reference_clustering_finds_clusters_on_every_third_point_and_averages_a
     assert torch.equal(again.traj, merged.traj)
     with pytest.raises(ValueError, match="clustering"):
         SamplingConfig(clustering="sklearn")
+
+
+def test_an_empty_reference_cluster_shows_its_nearest_kept_sample():
+    from predzoo.model.decoding import nearest_members
+    from predzoo.model.kmeans import KMeansResult
+
+    points = torch.tensor([[[0.0], [1.0], [5.0]]])  # (1, 3, 1) clustered points
+    samples = torch.tensor([[[10.0, 0.0], [11.0, 0.0], [15.0, 0.0]]])  # their full trajectories
+    centres = torch.tensor([[[0.2]]])
+    km = KMeansResult(labels=torch.zeros(1, 3, dtype=torch.long), centres=centres, counts=torch.ones(1, 1),
+                      points=points, weights=torch.tensor([[0.0, 1.0, 1.0]]))  # fmt: skip
+    assert nearest_members(km, samples).tolist() == [[[11.0, 0.0]]]  # not the filtered-out first sample
+    km.weights = None
+    assert nearest_members(km, samples).tolist() == [[[10.0, 0.0]]]

@@ -6,6 +6,7 @@ import itertools
 import os
 import subprocess
 import sys
+import warnings
 
 import pytest
 import torch
@@ -15,7 +16,7 @@ from predzoo.checkpoints import BEST, LAST, load_checkpoint
 from predzoo.cli import main
 from predzoo.data.cache import prepare
 from predzoo.data.fixture import VERSION
-from predzoo.errors import PredzooError
+from predzoo.errors import PluginError, PredzooError
 from predzoo.training.config import RunConfig
 from predzoo.training.tensorboard import EVENTS_DIR
 from predzoo.training.trainer import CURVES, train
@@ -218,3 +219,23 @@ def test_a_cosine_run_resumed_after_a_kill_follows_the_same_rates(caches, tmp_pa
     assert resumed.history == full.history
     a, b = (load_checkpoint(tmp_path / d / LAST)["model"] for d in ("killed", "full"))
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_checkpoint_without_the_lane_yaw_marker_warns_and_one_of_another_convention_is_refused(
+    uninterrupted, tmp_path
+):
+    _, out = uninterrupted
+    ckpt = torch.load(out / LAST, weights_only=False)
+    assert ckpt["node_yaw"] == "relative"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        load_checkpoint(out / LAST)  # the current convention: no warning
+    old = {k: v for k, v in ckpt.items() if k != "node_yaw"}
+    torch.save(old, tmp_path / "old.pt")
+    with pytest.warns(UserWarning, match="records no lane-yaw convention"):
+        load_checkpoint(tmp_path / "old.pt")
+    torch.save({**ckpt, "node_yaw": "agent_frame"}, tmp_path / "other.pt")
+    with pytest.raises(PredzooError, match="trained on lane yaw 'agent_frame'"):
+        load_checkpoint(tmp_path / "other.pt")
+    with pytest.raises(PluginError, match="lr_min_ratio"):
+        RunConfig.from_dict({"lr_min_ratio": 1.5})

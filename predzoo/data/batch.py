@@ -44,6 +44,9 @@ from predzoo.geometry import wrap_angle
 from predzoo.schema import SceneSample
 
 SUCCESSOR, PROXIMAL = 0, 1
+#: how ``node_feats`` gives lane yaw (see :func:`collate`); checkpoints record it, so that a model is never
+#: fed another convention than it was trained on without a word
+NODE_YAW = "relative"
 
 
 @dataclass

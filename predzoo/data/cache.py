@@ -14,6 +14,7 @@ import hashlib
 import json
 import multiprocessing as mp
 import os
+import socket
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
@@ -221,13 +222,25 @@ def prepare(
     return summary
 
 
+#: a half-written shard untouched this long is stale whoever wrote it (a day: no shard takes that long)
+STALE_TEMPORARY_SECONDS = 24 * 3600
+
+
 def remove_stale_temporaries(out: Path) -> list[Path]:
-    """Delete the half-written shards (``.shard-N.bin.tmp<pid>``) that killed writers left in ``out``;
-    a live process's file is left alone. Returns what was deleted."""
+    """Delete the half-written shards (``.shard-N.bin.tmp<host>-<pid>``) that killed writers left in
+    ``out``. A file of this host is stale when its process is gone; one of another host (caches may sit
+    on a shared disk) or of an older predzoo (``tmp<pid>``) only when untouched for a day. Returns what
+    was deleted."""
+    host = socket.gethostname()
     removed = []
     for tmp in out.glob(".shard-*.bin.tmp*"):
-        pid = tmp.name.rsplit(".tmp", 1)[-1]
-        if pid.isdigit() and not _alive(int(pid)):
+        writer_host, _, pid = tmp.name.rsplit(".tmp", 1)[-1].rpartition("-")
+        try:
+            age = time.time() - tmp.stat().st_mtime
+        except FileNotFoundError:  # its writer just finished
+            continue
+        mine = writer_host == host and pid.isdigit()
+        if (mine and not _alive(int(pid))) or age > STALE_TEMPORARY_SECONDS:
             tmp.unlink(missing_ok=True)
             removed.append(tmp)
     return removed

@@ -5,7 +5,8 @@ crosswalks), or from any dataset's centerlines through :meth:`MapLaneGraph.from_
 2). Each lane and lane connector is resampled at uniform spacing ≤ ``pose_spacing`` along its arc length
 and split into the fewest equal nodes of at most ``node_max_poses`` poses. Successor edges
 follow the lane and its ``connectivity``; proximal edges join nodes with a pair of poses closer than
-``proximal_dist`` whose yaws differ by less than ``proximal_yaw`` and that are not successors either way.
+``proximal_dist`` whose directions of motion differ by less than ``proximal_yaw`` (``proximal_yaw_of``)
+and that are not successors either way.
 Flags come from vectorised shapely 2 predicates, neighbours from a KD-tree: no per-pose Python loop.
 """
 

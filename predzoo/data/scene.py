@@ -269,8 +269,9 @@ def ground_truth_traversal(
 
     The reference (``get_visited_edges``) differs in ways not kept as options: it keeps revisits (so a
     node can get two visited out-edges), matches within π/3 and 5 m and else to the nearest node
-    whatever its heading, and stops at the first point outside the map extent (here no node lies beyond
-    it, so the walk just stays on its node). Its pose distance is ``traversal_distance = "pose"``.
+    whatever its heading, and stops at the first point outside the map extent padded by half a node
+    (here the walk follows the 6 s future over whatever nodes the crop kept, whole ones at the edge
+    included). Its pose distance is ``traversal_distance = "pose"``.
 
     :returns: ``gt_node_seq`` (G,) and ``gt_edges`` (G' , 2) with ``END`` as the terminal edge's target;
         both empty when no point matches any node.

@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import socket
 import struct
 from collections.abc import Sequence
 from pathlib import Path
@@ -39,6 +40,13 @@ def file_digest(path: Path) -> str:
     return h.hexdigest()
 
 
+def temporary_tag() -> str:
+    """``<host>-<pid>``: whose half-written shard a temporary file is (see
+    :func:`predzoo.data.cache.remove_stale_temporaries`); caches may sit on a disk that several hosts
+    share."""
+    return f"{socket.gethostname()}-{os.getpid()}"
+
+
 def write_shard(path: Path, samples: Sequence[SceneSample]) -> tuple[int, str]:
     """Write ``samples`` atomically to ``path``; return (bytes, digest)."""
     arrays: dict[str, np.ndarray] = {}
@@ -60,7 +68,7 @@ def write_shard(path: Path, samples: Sequence[SceneSample]) -> tuple[int, str]:
         offset += -(-arr.nbytes // ALIGN) * ALIGN
     head = json.dumps(header, separators=(",", ":")).encode()
     start = -(-(len(MAGIC) + 8 + len(head)) // ALIGN) * ALIGN
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp = path.with_name(f".{path.name}.tmp{temporary_tag()}")
     with open(tmp, "wb") as fh:
         fh.write(MAGIC + struct.pack("<Q", len(head)) + head)
         for name, arr in arrays.items():

@@ -76,7 +76,8 @@ class SamplingConfig:
     ranking: Literal["size", "ward"] = "size"
     #: how the samples are clustered: ``"full"``, k-means++ seeding on all F points (the paper says only
     #: "K-means"; predzoo's default), or ``"reference"``, the reference's ``cluster_traj``: random
-    #: initial centres (K distinct samples) and every third point only (0.5, 2, 3.5, 5 s at 2 Hz), so
+    #: initial centres (K distinct samples) on four points only, the first and every quarter of the
+    #: horizon (its ``0::3`` of 12: 0.5, 2, 3.5 and 5 s at 2 Hz; 0.1, 1.6, 3.1, 4.6 s for AV2's 60), so
     #: the far points, where samples spread most, do not drive the assignment. Either way a mode is the
     #: mean of its samples over all F points.
     clustering: Literal["full", "reference"] = "full"
@@ -102,8 +103,11 @@ class SamplingConfig:
 
 def nearest_members(km: KMeansResult, samples: Tensor) -> Tensor:
     """``(B, K, D)`` for each cluster, the sample (of ``samples`` (B, S, D)) whose clustered point lies
-    nearest its centre: what an empty cluster shows when clustering ran on a subset of the points."""
+    nearest its centre (among those of positive weight): what an empty cluster shows when clustering ran
+    on a subset of the points."""
     d = torch.cdist(km.centres, km.points)  # (B, K, S)
+    if km.weights is not None:
+        d = d.masked_fill(km.weights[:, None, :] <= 0, float("inf"))
     nearest = d.argmin(-1)
     return samples.gather(1, nearest[..., None].expand(-1, -1, samples.shape[-1]))
 
@@ -146,14 +150,8 @@ class SamplingDecoder(Decoder):
         keep = self.lane_filter(samples, enc)
         weights = None if keep is None else keep.to(flat.dtype)
         if getattr(self.config, "clustering", "full") == "reference":
-            km = batched_kmeans(
-                samples[:, :, ::3].reshape(b, s, -1),
-                k,
-                self.config.kmeans_iters,
-                generator,
-                weights,
-                "random",
-            )
+            points = samples[:, :, :: max(1, f // 4)].reshape(b, s, -1)
+            km = batched_kmeans(points, k, self.config.kmeans_iters, generator, weights, "random")
             fallback = nearest_members(km, flat)
         else:
             km = batched_kmeans(flat, k, self.config.kmeans_iters, generator, weights)

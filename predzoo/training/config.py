@@ -120,6 +120,8 @@ class RunConfig:
             raise PluginError(
                 f"unknown optimizer {config.optimizer!r}; choose one of {', '.join(OPTIMIZERS)}"
             )
+        if not 0.0 <= config.lr_min_ratio <= 1.0:
+            raise PluginError(f"lr_min_ratio must be in [0, 1], got {config.lr_min_ratio}")
         if config.lr_schedule not in LR_SCHEDULES:
             raise PluginError(
                 f"unknown lr_schedule {config.lr_schedule!r}; choose one of {', '.join(LR_SCHEDULES)}"

@@ -27,7 +27,7 @@ from torch.utils.data import DistributedSampler
 
 from predzoo import __version__
 from predzoo.checkpoints import BEST, LAST, build_model, load_checkpoint, save_atomic, with_cache_horizon
-from predzoo.data.batch import Batch
+from predzoo.data.batch import NODE_YAW, Batch
 from predzoo.data.dataset import CacheDataset, make_loader
 from predzoo.errors import PredzooError
 from predzoo.model.predictor import Predictor
@@ -226,6 +226,7 @@ def train(
                 "run": run.to_dict(),
                 "model_description": model.describe(),
                 "predzoo_version": __version__,
+                "node_yaw": NODE_YAW,
             }
             if improved:
                 save_atomic(ckpt, out / BEST)
