@@ -179,10 +179,10 @@ def crop_graph(
         return e[(e >= 0).all(axis=1)]
 
     if cfg.crop == "node":
-        poses, kept_counts = poses[keep[node_of_pose]], counts
+        poses, lengths = poses[keep[node_of_pose]], counts[keep]
     else:
-        poses = poses[inside]
-    return poses, kept_counts[keep].astype(np.int64), induced(graph.succ), induced(graph.prox)
+        poses, lengths = poses[inside], kept_counts[keep]
+    return poses, lengths.astype(np.int64), induced(graph.succ), induced(graph.prox)
 
 
 def start_nodes(node_poses: np.ndarray, node_of_pose: np.ndarray, cfg: SceneConfig) -> np.ndarray:

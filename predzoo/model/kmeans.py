@@ -95,7 +95,7 @@ def random_centres(
     return x.gather(1, chosen[..., None].expand(-1, -1, x.shape[-1]))
 
 
-def initial_centres(
+def _initial_centres(
     x: Tensor,
     xt: Tensor,
     x_sq: Tensor,
@@ -104,6 +104,7 @@ def initial_centres(
     weights: Tensor | None,
     init: str,
 ) -> Tensor:
+    """The starting centres of :func:`batched_kmeans` by ``init``."""
     if init == "random":
         return random_centres(x, k, generator, weights)
     if init != "k-means++":
@@ -173,7 +174,7 @@ def batched_kmeans(
     x, w = _checked(x, k, weights)
     b = x.shape[0]
     x_sq, xt = (x * x).sum(-1), x.transpose(1, 2).contiguous()
-    centres = initial_centres(x, xt, x_sq, k, generator, w, init)
+    centres = _initial_centres(x, xt, x_sq, k, generator, w, init)
     done = centres.clone()  # final centres, filled in as rows settle
     rows = torch.arange(b, device=x.device)  # the rows still iterating
     xs, xts, xs_sq, ws, cs = x, xt, x_sq, w, centres

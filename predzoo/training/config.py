@@ -86,12 +86,18 @@ class RunConfig:
             return False
         return last_epoch - max(best_epoch, self.pretrain_epochs - 1) >= self.patience
 
+    @property
+    def step_epochs(self) -> int:
+        """Epochs between step decays (0: none): ``lr_step_epochs``, else the reference's 10 with
+        ``adamw_step``."""
+        return self.lr_step_epochs or (10 if self.optimizer == "adamw_step" else 0)
+
     def schedule_summary(self) -> str:
         """One line for reports: epochs, optimiser, learning-rate schedule and sample counts."""
         if self.lr_schedule == "cosine":
             rate = f"{self.lr:g}, cosine to {self.lr * self.lr_min_ratio:g}"
         else:
-            step = self.lr_step_epochs or (10 if self.optimizer == "adamw_step" else 0)
+            step = self.step_epochs
             rate = f"{self.lr:g}" + (f", ×{self.lr_gamma:g} every {step} epochs" if step else ", constant")
         samples = f"; {self.train_samples} / {self.eval_samples} samples" if self.train_samples else ""
         return (

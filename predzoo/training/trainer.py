@@ -274,7 +274,6 @@ def _scheduler(
         return torch.optim.lr_scheduler.CosineAnnealingLR(
             optimizer, T_max=max(run.epochs, 1), eta_min=run.lr * run.lr_min_ratio
         )
-    step = run.lr_step_epochs or (10 if run.optimizer == "adamw_step" else 0)
-    if step <= 0:
+    if run.step_epochs <= 0:
         return None
-    return torch.optim.lr_scheduler.StepLR(optimizer, step_size=step, gamma=run.lr_gamma)
+    return torch.optim.lr_scheduler.StepLR(optimizer, step_size=run.step_epochs, gamma=run.lr_gamma)
