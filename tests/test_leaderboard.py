@@ -791,3 +791,20 @@ def test_run_keys_change_with_the_scene_config_of_the_caches(tmp_path, monkeypat
     after = build_plan(data, tables=["decoder"], budget="tiny", registry=ROOT / "registry.toml")
     pairs = list(zip(before.runs, after.runs, strict=True))
     assert pairs and all(a.digest == b.digest and a.key != b.key for a, b in pairs if a.config)
+
+
+def test_an_encoder_option_at_its_default_leaves_run_keys_as_they_were(tmp_path):
+    """``boundary_flag`` came after runs were keyed: off (its default) it is not in the key, so runs
+    trained before it existed are found again; on, it makes another run."""
+    data = DataSpec(str(tmp_path), "v1.0-trainval", "train", "train_val", "val", "quick")
+    text = (ROOT / "registry.toml").read_text()
+
+    def keys(flag: str | None) -> list[str]:
+        path = tmp_path / f"registry-{flag}.toml"
+        extra = f"[encoder.gat2]\nboundary_flag = {flag}\n" if flag else "[encoder.gat2]\n"
+        path.write_text(text.replace("[encoder.gat2]\n", extra))
+        return [r.key for r in build_plan(data, tables=["decoder"], budget="tiny", registry=path).runs]
+
+    default = keys(None)
+    assert keys("false") == default
+    assert all(a != b for a, b in zip(keys("true"), default, strict=True))

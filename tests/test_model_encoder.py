@@ -10,7 +10,7 @@ import torch
 
 from predzoo.data.batch import PROXIMAL, collate
 from predzoo.model import Encoder, EncoderConfig
-from predzoo.model.encoder import AgentNodeAttention, SequenceEncoder
+from predzoo.model.encoder import AgentNodeAttention, SequenceEncoder, boundary_flags
 from predzoo.registry import build_encoder, build_predictor
 from predzoo.schema import SceneSample
 from predzoo.testing import random_batch_samples
@@ -174,3 +174,36 @@ def test_attention_switch_drops_agent_modules():
     batch = collate(mixed_samples())
     agents = batch.agent_hist + 5.0
     assert torch.equal(enc(batch).nodes, enc(_perturbed(batch, agent_hist=agents)).nodes)
+
+
+def test_boundary_flag_marks_nodes_without_a_successor_in_the_crop():
+    samples = mixed_samples()
+    batch = collate(samples)
+    flags = boundary_flags(batch)
+    for i, s in enumerate(samples):
+        leaves = set(np.arange(s.num_nodes)) - set(s.succ_edges[:, 0].tolist())
+        assert set(np.flatnonzero(flags[i].numpy()).tolist()) == leaves
+    assert not flags[~batch.node_mask].any()
+
+
+def test_boundary_flag_is_off_by_default_and_read_when_on():
+    torch.manual_seed(0)
+    plain = build_encoder(EncoderConfig(graph_layer="none", num_layers=0)).eval()
+    assert plain.node_encoder.embed.in_features == 5
+    torch.manual_seed(0)
+    flagged = build_encoder(EncoderConfig(graph_layer="none", num_layers=0, boundary_flag=True)).eval()
+    assert flagged.node_encoder.embed.in_features == 6
+    batch = collate(random_batch_samples(3, 1, depth=3))
+    # drop one node's successor edges: it becomes a boundary node, which only the flagged encoder sees
+    # (no graph layers, so the edges themselves reach neither encoder)
+    succ = batch.edge_type == 0
+    keep = ~(succ & (batch.edge_index[0] == batch.edge_index[0, succ][0]))
+    assert (
+        boundary_flags(
+            cut := _perturbed(batch, edge_index=batch.edge_index[:, keep], edge_type=batch.edge_type[keep])
+        ).sum()
+        == boundary_flags(batch).sum() + 1
+    )
+    with torch.no_grad():
+        assert torch.equal(plain(batch).nodes, plain(cut).nodes)
+        assert not torch.equal(flagged(batch).nodes, flagged(cut).nodes)

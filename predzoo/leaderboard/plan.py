@@ -370,6 +370,18 @@ def _provenance(presets: Presets, encoder: str, decoder: str) -> dict[str, Any]:
     return out
 
 
+#: EncoderConfig fields added after run keys were first written, with their defaults: a field at its
+#: default is left out of the key, so runs trained before the field existed are still found.
+_ADDED_ENCODER_FIELDS: dict[str, Any] = {"boundary_flag": False}
+
+
+def _encoder_key(config: Any) -> dict[str, Any]:
+    fields = dataclasses.asdict(config)
+    return {
+        k: v for k, v in fields.items() if k not in _ADDED_ENCODER_FIELDS or v != _ADDED_ENCODER_FIELDS[k]
+    }
+
+
 def _hash(payload: Any) -> str:
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
@@ -409,7 +421,7 @@ def resolve_run(
     key = _hash(
         {
             "digest": digest,
-            "encoder": dataclasses.asdict(enc.config),
+            "encoder": _encoder_key(enc.config),
             "decoder": {"plugin": dec.plugin, "options": dec.options},
             "data": data.key,
             # the caches' scene config (schema included): a run trained on samples built another way

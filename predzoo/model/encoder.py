@@ -23,7 +23,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch_geometric.utils import to_undirected
 
-from predzoo.data.batch import PROXIMAL, Batch
+from predzoo.data.batch import PROXIMAL, SUCCESSOR, Batch
 from predzoo.model.base import EncoderDims, GraphLayer
 from predzoo.model.gru import gru_last_state
 from predzoo.model.layers import ConcatLinear, scaled_dot_attention
@@ -46,6 +46,11 @@ class EncoderConfig:
     target_features: int = 5
     agent_features: int = 6
     node_features: int = 5
+    #: append to every pose of a node a flag that is 1 when the node has no successor edge inside the
+    #: crop (the lane leaves the extent or ends). The paper's node features (§3) have no such flag, so
+    #: the default is off; the reference implementation (nachiket92/PGP, ``add_boundary_flag``) always
+    #: appends it: set ``boundary_flag = true`` in an encoder preset for its choice.
+    boundary_flag: bool = False
     #: size of the linear embedding before each GRU (16).
     embed_dim: int = 16
     #: GRU hidden size = size of every encoding (32).
@@ -134,6 +139,18 @@ class AgentNodeAttention(nn.Module):
         return F.leaky_relu(self.mix(nodes, ctx))
 
 
+def boundary_flags(batch: Batch) -> Tensor:
+    """``(B, N)`` bool: real nodes with no successor edge in the batch (boundary nodes of the crop).
+
+    Proximal edges do not count: a lane that ends at the extent's edge is a boundary node even when a
+    neighbouring lane runs beside it.
+    """
+    b, n = batch.node_mask.shape
+    has_successor = torch.zeros(b * n, dtype=torch.bool, device=batch.node_mask.device)
+    has_successor[batch.edge_index[0, batch.edge_type == SUCCESSOR]] = True
+    return batch.node_mask & ~has_successor.view(b, n)
+
+
 class Encoder(nn.Module):
     """Encodes a :class:`~predzoo.data.batch.Batch` into an :class:`EncoderOutput`.
 
@@ -152,7 +169,7 @@ class Encoder(nn.Module):
         self.config = cfg = config
         d = cfg.hidden_dim
         self.target_encoder = SequenceEncoder(cfg.target_features, cfg.embed_dim, d)
-        self.node_encoder = SequenceEncoder(cfg.node_features, cfg.embed_dim, d)
+        self.node_encoder = SequenceEncoder(cfg.node_features + cfg.boundary_flag, cfg.embed_dim, d)
         if cfg.agent_attention:
             self.agent_encoder = SequenceEncoder(cfg.agent_features, cfg.embed_dim, d)
             self.agent_node_attention = AgentNodeAttention(d)
@@ -167,7 +184,11 @@ class Encoder(nn.Module):
         cfg = self.config
         node_mask = batch.node_mask
         motion = self.target_encoder(batch.target_hist, batch.target_hist_mask)
-        nodes = self.node_encoder(batch.node_feats, batch.node_pose_mask)
+        node_feats = batch.node_feats
+        if cfg.boundary_flag:
+            flag = boundary_flags(batch).to(node_feats.dtype)
+            node_feats = torch.cat([node_feats, flag[..., None, None].expand(*node_feats.shape[:-1], 1)], -1)
+        nodes = self.node_encoder(node_feats, batch.node_pose_mask)
         if cfg.agent_attention:
             agents = self.agent_encoder(batch.agent_hist, batch.agent_hist_mask)
             allowed = batch.agent_node_mask & batch.agent_mask[:, None, :]
