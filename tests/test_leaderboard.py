@@ -722,7 +722,7 @@ def test_ray_executor_gives_the_process_pools_numbers_reuses_and_reports_failure
     assert {r.name for r in again if r.state == "failed"} == {r.name for r in records if r.state == "failed"}
 
 
-def test_the_standard_budget_trains_three_seeds_with_a_step_decay(
+def test_the_standard_budget_trains_three_seeds_with_a_cosine_schedule(
     env, data, fixture_root, registry, tmp_path, capsys
 ):
     base = ["leaderboard", "--registry", str(registry), "--dataroot", str(fixture_root), "--version", VERSION]
@@ -738,7 +738,7 @@ def test_the_standard_budget_trains_three_seeds_with_a_step_decay(
     config = (
         build_plan(data, budget="standard", registry=ROOT / "registry.toml", extra_rows=[]).runs[0].config
     )
-    assert config["lr_step_epochs"] == 10 and config["lr_gamma"] == 0.5 and config["finetune_epochs"] == 30
+    assert config["lr_schedule"] == "cosine" and config["pretrain_epochs"] == 8 and config["finetune_epochs"] == 22
 
 
 def test_a_run_finished_before_a_field_existed_counts_as_finished(tmp_path):

@@ -96,4 +96,4 @@ def test_run_trains_the_standard_budget_by_default_the_leaderboards_gat2_pgp(tmp
     plan = build_plan(data, tables=["encoder"], budget="standard", seeds=3)
     (theirs,) = [r for r in plan.runs if (r.encoder, r.decoder, r.seed) == ("gat2", "pgp", 0)]
     assert mine.digest() == theirs.digest
-    assert (mine.pretrain_epochs, mine.finetune_epochs, mine.lr_step_epochs) == (10, 30, 10)
+    assert (mine.pretrain_epochs, mine.finetune_epochs, mine.lr_schedule) == (8, 22, "cosine")

@@ -37,15 +37,18 @@ BUDGETS: dict[str, dict[str, Any]] = {
         "lr": 1e-3,
     },
     "standard": {
-        # the committed tables': learning curves on SUMO-town quick flatten with a step decay, not without
-        # (benchmarks/RESULTS.md, "Learning curves: the standard budget"); 3 seeds by default
-        "pretrain_epochs": 10,
-        "finetune_epochs": 30,
+        # the committed tables': half a cosine over 8 + 22 epochs, so that every decoder's validation
+        # curve has settled by the end within the sweep's ~3 h (benchmarks/RESULTS.md, "The standard
+        # budget, second choice: a cosine over 30 epochs"); 3 seeds by default. The step decay of the
+        # first tables (10 + 30, ×0.5 every 10) ended lower for PGP but left 18 of 33 seeds unsettled
+        # and took 4 h 36 min.
+        "pretrain_epochs": 8,
+        "finetune_epochs": 22,
         "train_samples": 200,
         "eval_samples": 1000,
         "lr": 1e-3,
-        "lr_step_epochs": 10,
-        "lr_gamma": 0.5,
+        "lr_schedule": "cosine",
+        "lr_min_ratio": 0.01,
     },
     "full": {
         "pretrain_epochs": 10,
