@@ -37,11 +37,11 @@ BUDGETS: dict[str, dict[str, Any]] = {
         "lr": 1e-3,
     },
     "standard": {
-        # the committed tables': half a cosine over 8 + 22 epochs, so that every decoder's validation
-        # curve has settled by the end within the sweep's ~3 h (benchmarks/RESULTS.md, "The standard
-        # budget, second choice: a cosine over 30 epochs"); 3 seeds by default. The step decay of the
-        # first tables (10 + 30, ×0.5 every 10) ended lower for PGP but left 18 of 33 seeds unsettled
-        # and took 4 h 36 min.
+        # the committed tables': half a cosine over 8 + 22 epochs, chosen to fit the sweep in ~3 h with its
+        # last epochs at a small rate (benchmarks/RESULTS.md, "The standard budget, second choice: a
+        # cosine over 30 epochs": gat2's PGP and Traversal-only curves settle, LV only does not); 3 seeds
+        # by default. The step decay of the first tables (10 + 30, ×0.5 every 10) ended lower for PGP
+        # but left 18 of 33 seeds unsettled and took 4 h 36 min.
         "pretrain_epochs": 8,
         "finetune_epochs": 22,
         "train_samples": 200,
