@@ -744,7 +744,11 @@ def test_the_standard_budget_trains_three_seeds_with_a_cosine_schedule(
     config = (
         build_plan(data, budget="standard", registry=ROOT / "registry.toml", extra_rows=[]).runs[0].config
     )
-    assert config["lr_schedule"] == "cosine" and config["pretrain_epochs"] == 8 and config["finetune_epochs"] == 22
+    assert (
+        config["lr_schedule"] == "cosine"
+        and config["pretrain_epochs"] == 8
+        and config["finetune_epochs"] == 22
+    )
 
 
 def test_a_run_finished_before_a_field_existed_counts_as_finished(tmp_path):
