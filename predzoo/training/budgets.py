@@ -2,9 +2,10 @@
 
 ``tiny`` is a smoke test; ``quick`` a first look in a few minutes on 2 CPU cores, not converged;
 ``standard`` (:data:`RUN_DEFAULT`, what ``predzoo run`` trains unless told otherwise) is chosen from
-learning curves on SUMO-town quick, where its validation minADE_10 flattens, and is the budget of the
-committed leaderboard tables (gat2 + pgp: minADE_10 1.43–1.47 over three seeds against 1.69 with
-``quick``; ``benchmarks/RESULTS.md``);
+learning curves on SUMO-town quick to fit the leaderboard's 33 runs in about 3 hours on 2 CPU cores, and
+is the budget of the committed leaderboard tables (gat2 + pgp: minADE_10 1.47–1.50 over three seeds).
+It does not fully converge PGP: twice its epochs gave 1.43 on the same seed (``benchmarks/RESULTS.md``,
+"Does 30 epochs converge?");
 ``full`` is for SUMO-town full on a workstation; ``paper`` is exactly the paper's schedule, for real
 nuScenes on a GPU (appendix A.5-A.6: Adam at 1e-4, batch 32, 100 pre-training + 100 fine-tuning epochs,
 200 trajectory samples in training; 1000 at evaluation, as the reference).
@@ -39,9 +40,9 @@ BUDGETS: dict[str, dict[str, Any]] = {
     "standard": {
         # the committed tables': half a cosine over 8 + 22 epochs, chosen to fit the sweep in ~3 h with its
         # last epochs at a small rate (benchmarks/RESULTS.md, "The standard budget, second choice: a
-        # cosine over 30 epochs": gat2's PGP and Traversal-only curves settle, LV only does not); 3 seeds
-        # by default. The step decay of the first tables (10 + 30, ×0.5 every 10) ended lower for PGP
-        # but left 18 of 33 seeds unsettled and took 4 h 36 min.
+        # cosine over 30 epochs"); 3 seeds by default. On the rebuilt lane graph PGP still gains at 30
+        # epochs: 16 + 44 lowered one seed's minADE_10 by 4.7 % ("Does 30 epochs converge?"). The step
+        # decay of the first tables (10 + 30, ×0.5 every 10) left 18 of 33 seeds unsettled, 4 h 36 min.
         "pretrain_epochs": 8,
         "finetune_epochs": 22,
         "train_samples": 200,
