@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from predzoo.data.batch import PROXIMAL, collate
+from predzoo.data.batch import PROXIMAL, SUCCESSOR, collate
 from predzoo.model import Encoder, EncoderConfig
 from predzoo.model.encoder import AgentNodeAttention, SequenceEncoder, boundary_flags
 from predzoo.registry import build_encoder, build_predictor
@@ -196,7 +196,7 @@ def test_boundary_flag_is_off_by_default_and_read_when_on():
     batch = collate(random_batch_samples(3, 1, depth=3))
     # drop one node's successor edges: it becomes a boundary node, which only the flagged encoder sees
     # (no graph layers, so the edges themselves reach neither encoder)
-    succ = batch.edge_type == 0
+    succ = batch.edge_type == SUCCESSOR
     keep = ~(succ & (batch.edge_index[0] == batch.edge_index[0, succ][0]))
     assert (
         boundary_flags(

@@ -24,7 +24,7 @@ from pathlib import Path
 from predzoo.config import SceneConfig
 from predzoo.data.adapter import DatasetAdapter
 from predzoo.data.nuscenes_adapter import NuScenesAdapter, SkipSample
-from predzoo.data.shards import file_digest, write_shard
+from predzoo.data.shards import file_digest, temporary_writer, write_shard
 from predzoo.errors import CacheError
 from predzoo.schema import SceneSample
 
@@ -234,13 +234,13 @@ def remove_stale_temporaries(out: Path) -> list[Path]:
     host = socket.gethostname()
     removed = []
     for tmp in out.glob(".shard-*.bin.tmp*"):
-        writer_host, _, pid = tmp.name.rsplit(".tmp", 1)[-1].rpartition("-")
+        writer_host, pid = temporary_writer(tmp)
         try:
             age = time.time() - tmp.stat().st_mtime
         except FileNotFoundError:  # its writer just finished
             continue
-        mine = writer_host == host and pid.isdigit()
-        if (mine and not _alive(int(pid))) or age > STALE_TEMPORARY_SECONDS:
+        mine = writer_host == host and pid is not None
+        if (mine and not _alive(pid)) or age > STALE_TEMPORARY_SECONDS:
             tmp.unlink(missing_ok=True)
             removed.append(tmp)
     return removed

@@ -47,6 +47,13 @@ def temporary_tag() -> str:
     return f"{socket.gethostname()}-{os.getpid()}"
 
 
+def temporary_writer(path: Path) -> tuple[str, int | None]:
+    """``(host, pid)`` of a temporary shard's writer from its name (``temporary_tag``); host ``""`` and
+    pid ``None`` where the name does not say (an older predzoo wrote ``tmp<pid>``)."""
+    host, _, pid = path.name.rsplit(".tmp", 1)[-1].rpartition("-")
+    return host, int(pid) if host and pid.isdigit() else None
+
+
 def write_shard(path: Path, samples: Sequence[SceneSample]) -> tuple[int, str]:
     """Write ``samples`` atomically to ``path``; return (bytes, digest)."""
     arrays: dict[str, np.ndarray] = {}

@@ -370,16 +370,14 @@ def _provenance(presets: Presets, encoder: str, decoder: str) -> dict[str, Any]:
     return out
 
 
-#: EncoderConfig fields added after run keys were first written, with their defaults: a field at its
-#: default is left out of the key, so runs trained before the field existed are still found.
-_ADDED_ENCODER_FIELDS: dict[str, Any] = {"boundary_flag": False}
+#: EncoderConfig fields added after run keys were first written: one at its default is left out of the
+#: key, so runs trained before the field existed are still found.
+_ADDED_ENCODER_FIELDS = frozenset({"boundary_flag"})
 
 
 def _encoder_key(config: Any) -> dict[str, Any]:
-    fields = dataclasses.asdict(config)
-    return {
-        k: v for k, v in fields.items() if k not in _ADDED_ENCODER_FIELDS or v != _ADDED_ENCODER_FIELDS[k]
-    }
+    defaults = {f.name: f.default for f in dataclasses.fields(config) if f.name in _ADDED_ENCODER_FIELDS}
+    return {k: v for k, v in dataclasses.asdict(config).items() if k not in defaults or v != defaults[k]}
 
 
 def _hash(payload: Any) -> str:
