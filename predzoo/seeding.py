@@ -35,6 +35,12 @@ def deterministic_kernels(device: str | torch.device = "cpu") -> Iterator[None]:
     of one run side by side then drift apart after a few hundred steps. Deterministic mode takes the
     serial loop instead (and is faster there: the atomic adds contend for a few cache lines). CUDA
     keeps its own setting: its deterministic kernels are slower and need ``CUBLAS_WORKSPACE_CONFIG``.
+
+    Deterministic mode also fills every new uninitialised tensor with NaN by default
+    (``torch.utils.deterministic.fill_uninitialized_memory``), a debugging aid against reading memory
+    never written. predzoo writes every tensor it allocates before reading it, so the fill is turned
+    off here: it wrote each of the decoders' and the GRU scan's buffers once more (issue 10: 3 ms of a
+    90 ms inference at S = 1000), and results are the same bits either way.
     """
     if torch.device(device).type != "cpu":
         yield
@@ -42,12 +48,15 @@ def deterministic_kernels(device: str | torch.device = "cpu") -> Iterator[None]:
     before = (
         torch.are_deterministic_algorithms_enabled(),
         torch.is_deterministic_algorithms_warn_only_enabled(),
+        torch.utils.deterministic.fill_uninitialized_memory,
     )
     torch.use_deterministic_algorithms(True, warn_only=True)
+    torch.utils.deterministic.fill_uninitialized_memory = False
     try:
         yield
     finally:
         torch.use_deterministic_algorithms(before[0], warn_only=before[1])
+        torch.utils.deterministic.fill_uninitialized_memory = before[2]
 
 
 def on_deterministic_kernels(fn: Callable[P, R]) -> Callable[P, R]:

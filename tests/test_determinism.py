@@ -71,13 +71,17 @@ def test_train_runs_with_deterministic_kernels_and_restores_the_setting():
 
     def fake(*args, **kwargs):
         seen["inside"] = torch.are_deterministic_algorithms_enabled()
+        # without the NaN fill of new tensors, which deterministic mode adds by default (issue 10)
+        seen["fill"] = torch.utils.deterministic.fill_uninitialized_memory
         return "done"
 
     assert trainer.train.__wrapped__.__name__ == "train"  # train() is the decorated function
     before = torch.are_deterministic_algorithms_enabled()
+    fill_before = torch.utils.deterministic.fill_uninitialized_memory
     assert on_deterministic_kernels(fake)(None, "a", "b", "c") == "done"
-    assert seen["inside"] is True
+    assert seen == {"inside": True, "fill": False}
     assert torch.are_deterministic_algorithms_enabled() == before
+    assert torch.utils.deterministic.fill_uninitialized_memory == fill_before
     with deterministic_kernels("cuda"):  # CUDA keeps its own (faster) kernels
         assert torch.are_deterministic_algorithms_enabled() == before
 

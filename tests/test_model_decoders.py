@@ -8,7 +8,9 @@ import torch
 from predzoo.data.batch import collate
 from predzoo.errors import PluginError
 from predzoo.model import Predictor
-from predzoo.model.policy import END
+from predzoo.model.decoding import latent_samples
+from predzoo.model.layers import ConcatLinear, ConcatMLP, masked_log_softmax, sample_categorical
+from predzoo.model.policy import END, sample_traversals
 from predzoo.registry import build_predictor, load_presets
 from predzoo.testing import random_batch_samples
 
@@ -168,3 +170,81 @@ def test_padding_and_masked_agents_do_not_change_predictions(decoder):
     a = model(batch, generator=torch.Generator().manual_seed(0))
     b = model(changed, generator=torch.Generator().manual_seed(0))
     assert torch.equal(a.traj, b.traj) and torch.equal(a.probs, b.probs) and torch.equal(a.samples, b.samples)
+
+
+def test_concat_linear_table_and_lookup_equal_the_layer_on_concatenated_rows():
+    torch.manual_seed(0)
+    layer = ConcatLinear([3, 4, 2], 6)
+    shared, routes, z = torch.randn(2, 3, requires_grad=True), torch.randn(5, 4), torch.randn(7, 2)
+    routes.requires_grad_(True)
+    z.requires_grad_(True)
+    owner = torch.tensor([0, 0, 1, 1, 1])  # the batch element of each route
+    index = torch.tensor([0, 4, 4, 2, 1, 3, 0])  # the route of each sample
+    fast = layer.lookup(layer.table({0: (shared, owner), 1: (routes, None)}), index, {2: z})
+    slow = layer(shared[owner[index]], routes[index], z)
+    torch.testing.assert_close(fast, slow, rtol=0, atol=1e-5)
+    weights = torch.randn_like(slow)
+    grads_fast = torch.autograd.grad((fast * weights).sum(), [shared, routes, z, *layer.parameters()])
+    grads_slow = torch.autograd.grad((slow * weights).sum(), [shared, routes, z, *layer.parameters()])
+    for a, b in zip(grads_fast, grads_slow, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-4)
+    # the terms are added as the broadcast sum adds them, so the digits are the same
+    rows = layer.table({0: (shared, owner), 1: (routes, None)})
+    assert torch.equal(rows, layer.linear.bias + layer.project(0, shared)[owner] + layer.project(1, routes))
+
+
+def test_tail_from_overwriting_its_input_gives_the_same_output_and_gradients():
+    torch.manual_seed(0)
+    mlp = ConcatMLP([3, 2], [8, 4])
+    x = torch.randn(6, 3, requires_grad=True)
+    plain = mlp.tail_from(mlp.head(x, torch.ones(6, 2)))
+    overwritten = mlp.tail_from(mlp.head(x, torch.ones(6, 2)), overwrite=True)
+    assert torch.equal(plain, overwritten)
+    (g_plain,) = torch.autograd.grad(plain.square().sum(), x)
+    (g_over,) = torch.autograd.grad(overwritten.square().sum(), x)
+    assert torch.equal(g_plain, g_over)
+
+
+def _straightforward_samples(model: Predictor, batch, decoder: str, seed: int) -> torch.Tensor:
+    """The samples of a sampling decoder as the paper writes its MLP: on the concatenated per-sample
+    inputs, every part broadcast to (B, S), drawing from the generator in the decoder's order."""
+    dec = model.decoder
+    g = torch.Generator().manual_seed(seed)
+    enc = model.encoder(batch)
+    b, s = enc.batch_size, dec.num_samples()
+    expand = lambda x: x[:, None].expand(b, s, -1)  # noqa: E731
+    if decoder in TRAVERSING:
+        policy = dec.policy(enc)
+        traversals = sample_traversals(policy, enc.start_node_mask, s, dec.config.horizon, g)
+        context, _, inverse = dec.route_context(enc, traversals)
+        parts = [expand(enc.motion), context[inverse]]
+        if decoder == "pgp":
+            parts.append(latent_samples(b, s, dec.latent_dim, context, g))
+    else:
+        context = dec.attention(enc.motion, enc.nodes, enc.node_mask)
+        parts = [expand(enc.motion), expand(context)]
+        if decoder == "goals_lv":
+            scores = dec.goal_header(enc.nodes, enc.motion[:, None]).squeeze(-1)
+            goals = sample_categorical(masked_log_softmax(scores, enc.node_mask).exp(), s, g)
+            parts.append(latent_samples(b, s, dec.config.latent_dim, context, g))
+            parts.append(enc.nodes[torch.arange(b)[:, None], goals])
+        else:
+            parts.append(latent_samples(b, s, dec.config.latent_dim, context, g))
+    return dec.trajectory(*parts).view(b, s, dec.config.future_steps, 2)
+
+
+@pytest.mark.parametrize("decoder", sorted(SAMPLING))
+def test_samples_equal_the_mlp_on_concatenated_inputs(decoder, batch):
+    model = small_model("gat2", decoder).set_stage("finetune").train()
+    fast = model(batch, generator=torch.Generator().manual_seed(5)).samples
+    slow = _straightforward_samples(model, batch, decoder, seed=5)
+    torch.testing.assert_close(fast, slow, rtol=0, atol=1e-5)
+    weights = torch.randn_like(slow)
+    params = [p for p in model.parameters() if p.requires_grad]
+    grads_fast = torch.autograd.grad((fast * weights).sum(), params, allow_unused=True)
+    grads_slow = torch.autograd.grad((slow * weights).sum(), params, allow_unused=True)
+    for p, a, b in zip(params, grads_fast, grads_slow, strict=True):
+        if a is None or b is None:
+            assert a is None and b is None or (a if b is None else b).abs().max() == 0
+            continue
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-4, msg=lambda m, p=p: f"{tuple(p.shape)}: {m}")

@@ -64,15 +64,17 @@ class GoalsLVDecoder(SamplingDecoder):
             goals = torch.where(gt >= 0, gt.expand(b, s), goals)
         context = self.attention(enc.motion, enc.nodes, enc.node_mask)
         head = self.trajectory.head
-        goal_part = head.project(3, enc.nodes).gather(1, goals[..., None].expand(b, s, c.hidden_dim))
-        pre = (
-            head.linear.bias
-            + head.project(0, enc.motion)[:, None]
-            + head.project(1, context)[:, None]
-            + head.project(2, latent_samples(b, s, c.latent_dim, context, generator))
-            + goal_part  # padded nodes encode to exactly 0
-        )
-        samples = self.trajectory.tail_from(pre).view(b, s, c.future_steps, 2)
+        # one row per (batch element, goal node): what the samples with that goal share; z, the one part
+        # that differs per sample, is added into the looked-up rows in place
+        n = enc.nodes.shape[1]
+        owner = torch.arange(b, device=goals.device).repeat_interleave(n)
+        per_goal = head.table(
+            {0: (enc.motion, owner), 1: (context, owner), 3: (enc.nodes.reshape(b * n, -1), None)}
+        )  # padded nodes encode to exactly 0
+        z = latent_samples(b, s, c.latent_dim, context, generator)
+        rows = goals + torch.arange(b, device=goals.device)[:, None] * n
+        pre = head.lookup(per_goal, rows, {2: z})
+        samples = self.trajectory.tail_from(pre, overwrite=True).view(b, s, c.future_steps, 2)
         pred = self.summarise(samples, generator, enc)
         pred.aux.update(goal_log_probs=goal_log_probs, goals=goals)
         return pred

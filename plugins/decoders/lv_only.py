@@ -42,7 +42,11 @@ class LVOnlyDecoder(SamplingDecoder):
         b, s = enc.batch_size, self.num_samples()
         context = self.attention(enc.motion, enc.nodes, enc.node_mask)
         z = latent_samples(b, s, c.latent_dim, context, generator)
-        samples = self.trajectory(enc.motion[:, None], context[:, None], z)
+        head = self.trajectory.head
+        # the part the S samples of a target share, once per target; z added into its copies in place
+        shared = head.table({0: (enc.motion, None), 1: (context, None)})
+        rows = torch.arange(b, device=z.device).repeat_interleave(s)
+        samples = self.trajectory.tail_from(head.lookup(shared, rows, {2: z}), overwrite=True)
         return self.summarise(samples.view(b, s, c.future_steps, 2), generator, enc)
 
 

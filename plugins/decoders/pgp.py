@@ -86,20 +86,22 @@ class PGPDecoder(SamplingDecoder):
             if not bool(known.all()):
                 sampled = sample_traversals(policy, enc.start_node_mask, s, c.horizon, generator)
                 traversals = torch.where(known, traversals, sampled)
-        context, inverse = self.route_context(enc, traversals)
+        context, owner, inverse = self.route_context(enc, traversals)
         head = self.trajectory.head
-        route = head.project(1, context).index_select(0, inverse.reshape(-1)).view(b, s, -1)
-        pre = head.linear.bias + head.project(0, enc.motion)[:, None] + route
-        if self.latent_dim:
-            pre = pre + head.project(2, latent_samples(b, s, self.latent_dim, pre, generator))
-        samples = self.trajectory.tail_from(pre).view(b, s, c.future_steps, 2)
+        # what samples share is projected once per distinct route (h_motion's part and the bias with it);
+        # z, the one part that differs per sample, is added into the looked-up rows in place
+        per_route = head.table({0: (enc.motion, owner), 1: (context, None)})
+        z = {2: latent_samples(b, s, self.latent_dim, context, generator)} if self.latent_dim else None
+        pre = head.lookup(per_route, inverse, z)
+        samples = self.trajectory.tail_from(pre, overwrite=True).view(b, s, c.future_steps, 2)
         pred = self.summarise(samples, generator, enc)
         pred.traversals = traversals
         pred.aux["policy"] = policy
         return pred
 
-    def route_context(self, enc: EncoderOutput, traversals: Tensor) -> tuple[Tensor, Tensor]:
-        """Context C of each distinct (sample, traversal) pair, and the ``(B, S)`` index into them.
+    def route_context(self, enc: EncoderOutput, traversals: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Context C of each distinct (batch element, traversal) pair, the batch element of each, and the
+        ``(B, S)`` index of every sample's pair.
 
         Traversals repeat a lot (1000 roll-outs over a handful of routes), so attention runs once per
         distinct one: one :func:`unique_rows` over the whole batch, no loop over batch elements.
@@ -109,7 +111,7 @@ class PGPDecoder(SamplingDecoder):
         rows, inverse = unique_rows(torch.cat([owner, traversals], -1).view(b * s, h + 1))
         positions = self.positions if self.positions.numel() else None
         context = self.attention.along_paths(enc.motion, enc.nodes, rows[:, 1:], rows[:, 0], positions)
-        return context, inverse.view(b, s)
+        return context, rows[:, 0], inverse.view(b, s)
 
     def loss(self, pred: Prediction, targets: Targets) -> dict[str, Tensor]:
         reg = self.regression_loss(pred, targets)

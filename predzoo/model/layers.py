@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -160,8 +160,12 @@ class ConcatLinear(nn.Module):
 
     def project(self, i: int, x: Tensor) -> Tensor:
         """Part ``i``'s share of the output, without bias."""
+        return x @ self.weight_of(i).T
+
+    def weight_of(self, i: int) -> Tensor:
+        """``(out_dim, d_i)`` the columns of the weight that multiply part ``i``."""
         start = self._starts[i]
-        return x @ self.linear.weight[:, start : start + self.in_dims[i]].T
+        return self.linear.weight[:, start : start + self.in_dims[i]]
 
     def gathered(self, *parts: tuple[Tensor, Tensor]) -> Tensor:
         """The layer on rows whose parts are looked up: each ``(x_i, index_i)`` projects part ``i`` once
@@ -169,9 +173,40 @@ class ConcatLinear(nn.Module):
         ``x_i[index_i]``, at the cost of the (fewer) rows where the parts live."""
         if len(parts) != len(self.in_dims):
             raise ValueError(f"{self!r} takes {len(self.in_dims)} inputs, got {len(parts)}")
-        out = self.linear.bias
-        for i, (x, index) in enumerate(parts):
-            out = out + self.project(i, x).index_select(0, index)
+        return self.table(dict(enumerate(parts)))
+
+    def table(self, parts: Mapping[int, tuple[Tensor, Tensor | None]]) -> Tensor:
+        """Bias plus the parts ``{i: (x_i, index_i)}``, each projected once per row of ``x_i`` and gathered
+        by ``index_i`` (``None``: ``x_i``'s rows are the output's): the pre-activations of rows that share
+        those parts, or, with some parts left out, a table of partial sums for :meth:`lookup`.
+
+        The sum is accumulated in place into the first gathered part, so it allocates one
+        ``(rows × out_dim)`` tensor, not one per part and per sum; the terms are added in the order
+        ``bias + x_0 + x_1 + …``, so the digits are those of the broadcast sum.
+        """
+        if not parts:
+            raise ValueError(f"{self!r}: a table needs at least one part")
+        out: Tensor | None = None
+        for i, (x, index) in parts.items():
+            part = self.project(i, x)
+            if index is not None:
+                part = part.index_select(0, index)
+            out = part.add_(self.linear.bias) if out is None else out.add_(part)
+        assert out is not None
+        return out
+
+    def lookup(self, table: Tensor, index: Tensor, per_row: Mapping[int, Tensor] | None = None) -> Tensor:
+        """``(R, out_dim)`` pre-activations ``table[index]`` plus the parts ``{i: x_i}`` that differ on
+        every row (``x_i`` reshapable to ``(R, d_i)``), each added by an in-place matrix product.
+
+        For sampled rows (issue 10): a table row holds the bias and what S samples share (h_motion, a
+        route's context, a goal), and the latent z of each sample is the only per-row part. At S = 1000
+        and batch 32 that is one ``(32000 × 128)`` tensor written once instead of five (the broadcast
+        parts, the gathered route, the z projection and two sums).
+        """
+        out = table.index_select(0, index.reshape(-1))
+        for i, x in (per_row or {}).items():
+            out.addmm_(x.reshape(-1, self.in_dims[i]), self.weight_of(i).T)
         return out
 
     def forward(self, *parts: Tensor) -> Tensor:
@@ -204,9 +239,18 @@ class ConcatMLP(nn.Module):
             layers += [nn.LeakyReLU(), nn.Linear(a, b)]
         self.tail = nn.Sequential(*layers)
 
-    def tail_from(self, pre: Tensor) -> Tensor:
-        """The rest of the MLP from the head's pre-activation (sum of projected parts plus bias)."""
-        return self.tail(pre) if len(self.tail) else pre
+    def tail_from(self, pre: Tensor, *, overwrite: bool = False) -> Tensor:
+        """The rest of the MLP from the head's pre-activation (sum of projected parts plus bias).
+
+        With ``overwrite`` the first activation is applied in place, so ``pre`` (which the caller must not
+        use again) is not copied: for the decoders' ``(B·S × 128)`` pre-activations.
+        """
+        layers = list(self.tail)
+        if overwrite and layers and isinstance(layers[0], nn.LeakyReLU):
+            pre = F.leaky_relu_(pre, layers.pop(0).negative_slope)
+        for layer in layers:
+            pre = layer(pre)
+        return pre
 
     def forward(self, *parts: Tensor) -> Tensor:
         return self.tail_from(self.head(*parts))
