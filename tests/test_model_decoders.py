@@ -244,7 +244,7 @@ def test_samples_equal_the_mlp_on_concatenated_inputs(decoder, batch):
     grads_fast = torch.autograd.grad((fast * weights).sum(), params, allow_unused=True)
     grads_slow = torch.autograd.grad((slow * weights).sum(), params, allow_unused=True)
     for p, a, b in zip(params, grads_fast, grads_slow, strict=True):
-        if a is None or b is None:
-            assert a is None and b is None or (a if b is None else b).abs().max() == 0
+        if a is None or b is None:  # unused on one path: then it must have no gradient on the other
+            assert all(g is None or not g.any() for g in (a, b))
             continue
         torch.testing.assert_close(a, b, rtol=0, atol=1e-4, msg=lambda m, p=p: f"{tuple(p.shape)}: {m}")
