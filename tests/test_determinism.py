@@ -78,10 +78,14 @@ def test_train_runs_with_deterministic_kernels_and_restores_the_setting():
     assert trainer.train.__wrapped__.__name__ == "train"  # train() is the decorated function
     before = torch.are_deterministic_algorithms_enabled()
     fill_before = torch.utils.deterministic.fill_uninitialized_memory
-    assert on_deterministic_kernels(fake)(None, "a", "b", "c") == "done"
-    assert seen == {"inside": True, "fill": False}
-    assert torch.are_deterministic_algorithms_enabled() == before
-    assert torch.utils.deterministic.fill_uninitialized_memory == fill_before
+    torch.utils.deterministic.fill_uninitialized_memory = True  # torch's default
+    try:
+        assert on_deterministic_kernels(fake)(None, "a", "b", "c") == "done"
+        assert seen == {"inside": True, "fill": False}
+        assert torch.are_deterministic_algorithms_enabled() == before
+        assert torch.utils.deterministic.fill_uninitialized_memory is True
+    finally:
+        torch.utils.deterministic.fill_uninitialized_memory = fill_before
     with deterministic_kernels("cuda"):  # CUDA keeps its own (faster) kernels
         assert torch.are_deterministic_algorithms_enabled() == before
 
@@ -95,3 +99,30 @@ def test_worker_threads_do_not_depend_on_jobs_or_the_environment(monkeypatch, tm
         for cpus in (1, 2)
     }
     assert counts == {(jobs, cpus): cpus for jobs, cpus in counts}
+
+
+@pytest.mark.parametrize("decoder", ["pgp", "goals_lv", "lv_only", "mtp"])
+def test_no_tensor_is_read_before_it_is_written(decoder):
+    """Deterministic kernels run without torch's NaN fill of new tensors; with the fill on, a training
+    step (GRU scans, decoder, loss, backward) must give the same bits, so no buffer is read unwritten."""
+    from predzoo.data.batch import collate
+    from predzoo.registry import build_predictor
+    from predzoo.testing import random_batch_samples
+
+    batch = collate([*random_batch_samples(0, 2), *random_batch_samples(1, 1, num_agents=3, depth=2)])
+
+    def step(fill: bool) -> list[torch.Tensor]:
+        torch.manual_seed(0)
+        samples = {} if decoder == "mtp" else {"train_samples": 40, "eval_samples": 40}
+        model = build_predictor("gat2", decoder, **samples).train()
+        with deterministic_kernels("cpu"):
+            torch.utils.deterministic.fill_uninitialized_memory = fill
+            loss = model.loss(batch, model(batch, generator=torch.Generator().manual_seed(1)))["total"]
+            loss.backward()
+            with torch.no_grad():
+                traj = model.predict(batch, generator=torch.Generator().manual_seed(2)).traj
+        return [loss.detach(), traj, *(p.grad for p in model.parameters() if p.grad is not None)]
+
+    filled, plain = step(fill=True), step(fill=False)
+    assert all(torch.isfinite(t).all() for t in filled)
+    assert all(torch.equal(a, b) for a, b in zip(filled, plain, strict=True))

@@ -172,15 +172,15 @@ def test_padding_and_masked_agents_do_not_change_predictions(decoder):
     assert torch.equal(a.traj, b.traj) and torch.equal(a.probs, b.probs) and torch.equal(a.samples, b.samples)
 
 
-def test_concat_linear_table_and_lookup_equal_the_layer_on_concatenated_rows():
+def test_concat_linear_sampled_equals_the_layer_on_concatenated_rows():
     torch.manual_seed(0)
     layer = ConcatLinear([3, 4, 2], 6)
-    shared, routes, z = torch.randn(2, 3, requires_grad=True), torch.randn(5, 4), torch.randn(7, 2)
-    routes.requires_grad_(True)
-    z.requires_grad_(True)
+    shared, routes, z = torch.randn(2, 3), torch.randn(5, 4), torch.randn(7, 2)
+    for x in (shared, routes, z):
+        x.requires_grad_(True)
     owner = torch.tensor([0, 0, 1, 1, 1])  # the batch element of each route
     index = torch.tensor([0, 4, 4, 2, 1, 3, 0])  # the route of each sample
-    fast = layer.lookup(layer.table({0: (shared, owner), 1: (routes, None)}), index, {2: z})
+    fast = layer.sampled({0: (shared, owner), 1: (routes, None)}, index, {2: z})
     slow = layer(shared[owner[index]], routes[index], z)
     torch.testing.assert_close(fast, slow, rtol=0, atol=1e-5)
     weights = torch.randn_like(slow)
@@ -188,21 +188,45 @@ def test_concat_linear_table_and_lookup_equal_the_layer_on_concatenated_rows():
     grads_slow = torch.autograd.grad((slow * weights).sum(), [shared, routes, z, *layer.parameters()])
     for a, b in zip(grads_fast, grads_slow, strict=True):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-4)
-    # the terms are added as the broadcast sum adds them, so the digits are the same
-    rows = layer.table({0: (shared, owner), 1: (routes, None)})
-    assert torch.equal(rows, layer.linear.bias + layer.project(0, shared)[owner] + layer.project(1, routes))
+    # the shared sum is the broadcast sum's, digit for digit, whatever order the parts come in
+    table = layer.sampled({1: (routes, None), 0: (shared, owner)}, torch.arange(5), {2: torch.zeros(5, 2)})
+    assert torch.equal(table, layer.linear.bias + layer.project(0, shared)[owner] + layer.project(1, routes))
+
+
+@pytest.mark.parametrize(
+    ("shared", "per_row", "message"),
+    [
+        ({0: "s", 1: "r"}, {}, r"parts \[0, 1, 2\] once each, got \[0, 1\]"),
+        ({0: "s", 1: "r"}, {1: "z", 2: "z"}, r"once each, got \[0, 1, 1, 2\]"),
+        ({0: "s", 1: "r"}, {2: "r"}, "part 2 has 4 features, expected 2"),
+    ],
+)
+def test_concat_linear_sampled_refuses_a_part_missing_twice_or_misshapen(shared, per_row, message):
+    layer = ConcatLinear([3, 4, 2], 6)
+    x = {"s": (torch.randn(2, 3), torch.tensor([0, 1])), "r": (torch.randn(2, 4), None)}
+    rows = {"z": torch.randn(2, 2), "r": torch.randn(2, 4)}
+    with pytest.raises(ValueError, match=message):
+        layer.sampled(
+            {i: x[k] for i, k in shared.items()},
+            torch.tensor([0, 1]),
+            {i: rows[k] for i, k in per_row.items()},
+        )
 
 
 def test_tail_from_overwriting_its_input_gives_the_same_output_and_gradients():
     torch.manual_seed(0)
     mlp = ConcatMLP([3, 2], [8, 4])
     x = torch.randn(6, 3, requires_grad=True)
-    plain = mlp.tail_from(mlp.head(x, torch.ones(6, 2)))
-    overwritten = mlp.tail_from(mlp.head(x, torch.ones(6, 2)), overwrite=True)
-    assert torch.equal(plain, overwritten)
+    kept, overwritten = mlp.head(x, torch.ones(6, 2)), mlp.head(x, torch.ones(6, 2))
+    copy = kept.detach().clone()
+    plain = mlp.tail_from(kept)
+    fast = mlp.tail_from(overwritten, overwrite=True)
+    assert torch.equal(kept, copy)  # left as it was
+    assert not torch.equal(overwritten, copy)  # activated in place (some entries were negative)
+    assert torch.equal(plain, fast)
     (g_plain,) = torch.autograd.grad(plain.square().sum(), x)
-    (g_over,) = torch.autograd.grad(overwritten.square().sum(), x)
-    assert torch.equal(g_plain, g_over)
+    (g_fast,) = torch.autograd.grad(fast.square().sum(), x)
+    assert torch.equal(g_plain, g_fast)
 
 
 def _straightforward_samples(model: Predictor, batch, decoder: str, seed: int) -> torch.Tensor:

@@ -64,16 +64,15 @@ class GoalsLVDecoder(SamplingDecoder):
             goals = torch.where(gt >= 0, gt.expand(b, s), goals)
         context = self.attention(enc.motion, enc.nodes, enc.node_mask)
         head = self.trajectory.head
-        # one row per (batch element, goal node): what the samples with that goal share; z, the one part
-        # that differs per sample, is added into the looked-up rows in place
+        # h_motion, C and the goal's encoding are summed once per (batch element, node); z, the one part
+        # that differs per sample, is added into each sample's copy of its goal's row (padded nodes'
+        # rows are never looked up: their goal probability is 0)
         n = enc.nodes.shape[1]
         owner = torch.arange(b, device=goals.device).repeat_interleave(n)
-        per_goal = head.table(
-            {0: (enc.motion, owner), 1: (context, owner), 3: (enc.nodes.reshape(b * n, -1), None)}
-        )  # padded nodes encode to exactly 0
         z = latent_samples(b, s, c.latent_dim, context, generator)
         rows = goals + torch.arange(b, device=goals.device)[:, None] * n
-        pre = head.lookup(per_goal, rows, {2: z})
+        shared = {0: (enc.motion, owner), 1: (context, owner), 3: (enc.nodes.reshape(b * n, -1), None)}
+        pre = head.sampled(shared, rows, {2: z})
         samples = self.trajectory.tail_from(pre, overwrite=True).view(b, s, c.future_steps, 2)
         pred = self.summarise(samples, generator, enc)
         pred.aux.update(goal_log_probs=goal_log_probs, goals=goals)

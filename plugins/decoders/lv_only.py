@@ -43,10 +43,10 @@ class LVOnlyDecoder(SamplingDecoder):
         context = self.attention(enc.motion, enc.nodes, enc.node_mask)
         z = latent_samples(b, s, c.latent_dim, context, generator)
         head = self.trajectory.head
-        # the part the S samples of a target share, once per target; z added into its copies in place
-        shared = head.table({0: (enc.motion, None), 1: (context, None)})
+        # h_motion and C summed once per target; z added into each sample's copy of that row
         rows = torch.arange(b, device=z.device).repeat_interleave(s)
-        samples = self.trajectory.tail_from(head.lookup(shared, rows, {2: z}), overwrite=True)
+        pre = head.sampled({0: (enc.motion, None), 1: (context, None)}, rows, {2: z})
+        samples = self.trajectory.tail_from(pre, overwrite=True)
         return self.summarise(samples.view(b, s, c.future_steps, 2), generator, enc)
 
 

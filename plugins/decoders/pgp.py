@@ -88,11 +88,10 @@ class PGPDecoder(SamplingDecoder):
                 traversals = torch.where(known, traversals, sampled)
         context, owner, inverse = self.route_context(enc, traversals)
         head = self.trajectory.head
-        # what samples share is projected once per distinct route (h_motion's part and the bias with it);
-        # z, the one part that differs per sample, is added into the looked-up rows in place
-        per_route = head.table({0: (enc.motion, owner), 1: (context, None)})
-        z = {2: latent_samples(b, s, self.latent_dim, context, generator)} if self.latent_dim else None
-        pre = head.lookup(per_route, inverse, z)
+        # h_motion and C are summed once per distinct route; z, the one part that differs per sample,
+        # is added into each sample's copy of its route's row
+        per_sample = {2: latent_samples(b, s, self.latent_dim, context, generator)} if self.latent_dim else {}
+        pre = head.sampled({0: (enc.motion, owner), 1: (context, None)}, inverse, per_sample)
         samples = self.trajectory.tail_from(pre, overwrite=True).view(b, s, c.future_steps, 2)
         pred = self.summarise(samples, generator, enc)
         pred.traversals = traversals

@@ -173,40 +173,48 @@ class ConcatLinear(nn.Module):
         ``x_i[index_i]``, at the cost of the (fewer) rows where the parts live."""
         if len(parts) != len(self.in_dims):
             raise ValueError(f"{self!r} takes {len(self.in_dims)} inputs, got {len(parts)}")
-        return self.table(dict(enumerate(parts)))
+        return self._table(dict(enumerate(parts)))
 
-    def table(self, parts: Mapping[int, tuple[Tensor, Tensor | None]]) -> Tensor:
-        """Bias plus the parts ``{i: (x_i, index_i)}``, each projected once per row of ``x_i`` and gathered
-        by ``index_i`` (``None``: ``x_i``'s rows are the output's): the pre-activations of rows that share
-        those parts, or, with some parts left out, a table of partial sums for :meth:`lookup`.
+    def sampled(
+        self,
+        shared: Mapping[int, tuple[Tensor, Tensor | None]],
+        index: Tensor,
+        per_row: Mapping[int, Tensor] | None = None,
+    ) -> Tensor:
+        """``(R, out_dim)`` the layer on R rows (samples) that share some parts and differ in others.
 
-        The sum is accumulated in place into the first gathered part, so it allocates one
-        ``(rows × out_dim)`` tensor, not one per part and per sum; the terms are added in the order
-        ``bias + x_0 + x_1 + …``, so the digits are those of the broadcast sum.
+        The ``shared`` parts ``{i: (x_i, index_i)}`` and the bias are summed once per row of a table, as
+        in :meth:`gathered` (``index_i`` ``None``: ``x_i``'s rows are the table's); every sample takes
+        its table row by ``index`` (R,), and each ``per_row`` part ``{i: x_i}`` (``x_i`` of R rows) is
+        added into the looked-up rows by an in-place matrix product. Every part must be given once.
+
+        Why (issue 10): S samples of a target share h_motion, a route's context or a goal and differ
+        only in the latent z, so the sum over parts is made per shared row, and the ``(R × out_dim)``
+        tensor is written once, not once per part and per sum.
         """
-        if not parts:
-            raise ValueError(f"{self!r}: a table needs at least one part")
+        per_row = per_row or {}
+        given = sorted([*shared, *per_row])
+        if given != list(range(len(self.in_dims))):
+            raise ValueError(f"{self!r} takes parts {list(range(len(self.in_dims)))} once each, got {given}")
+        out = self._table(shared).index_select(0, index.reshape(-1))
+        for i, x in per_row.items():
+            if x.shape[-1] != self.in_dims[i]:
+                raise ValueError(f"{self!r}: part {i} has {x.shape[-1]} features, expected {self.in_dims[i]}")
+            out.addmm_(x.reshape(out.shape[0], self.in_dims[i]), self.weight_of(i).T)
+        return out
+
+    def _table(self, parts: Mapping[int, tuple[Tensor, Tensor | None]]) -> Tensor:
+        """Bias plus the ``parts`` projected where they live and gathered, accumulated in place into the
+        first of them (one ``(rows × out_dim)`` tensor, not one per part and per sum), in the order of
+        the parts' indices: ``bias + x_0 + x_1 + …``, the digits of the broadcast sum."""
         out: Tensor | None = None
-        for i, (x, index) in parts.items():
+        for i, (x, index) in sorted(parts.items()):
             part = self.project(i, x)
             if index is not None:
                 part = part.index_select(0, index)
             out = part.add_(self.linear.bias) if out is None else out.add_(part)
-        assert out is not None
-        return out
-
-    def lookup(self, table: Tensor, index: Tensor, per_row: Mapping[int, Tensor] | None = None) -> Tensor:
-        """``(R, out_dim)`` pre-activations ``table[index]`` plus the parts ``{i: x_i}`` that differ on
-        every row (``x_i`` reshapable to ``(R, d_i)``), each added by an in-place matrix product.
-
-        For sampled rows (issue 10): a table row holds the bias and what S samples share (h_motion, a
-        route's context, a goal), and the latent z of each sample is the only per-row part. At S = 1000
-        and batch 32 that is one ``(32000 × 128)`` tensor written once instead of five (the broadcast
-        parts, the gathered route, the z projection and two sums).
-        """
-        out = table.index_select(0, index.reshape(-1))
-        for i, x in (per_row or {}).items():
-            out.addmm_(x.reshape(-1, self.in_dims[i]), self.weight_of(i).T)
+        if out is None:
+            raise ValueError(f"{self!r}: a table needs at least one part")
         return out
 
     def forward(self, *parts: Tensor) -> Tensor:

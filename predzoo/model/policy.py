@@ -117,9 +117,9 @@ class PolicyHeader(nn.Module):
         edge_pre = self.edge_mlp.head.gathered(
             (enc.motion, src // n), (flat, src), (flat, dst), (types, enc.edge_type)
         )
-        edge_logit = self.edge_mlp.tail_from(edge_pre).squeeze(-1)
+        edge_logit = self.edge_mlp.tail_from(edge_pre, overwrite=True).squeeze(-1)
         end_pre = self.end_mlp.head.gathered((enc.motion, real // n), (flat, real))
-        end_logit = self.end_mlp.tail_from(end_pre).squeeze(-1)
+        end_logit = self.end_mlp.tail_from(end_pre, overwrite=True).squeeze(-1)
         logp = segment_log_softmax(torch.cat([edge_logit, end_logit]), torch.cat([src, real]), b * n)
         end = torch.zeros(b * n, dtype=logp.dtype, device=logp.device).index_put((real,), logp[len(src) :])
         return PolicyOutput(
