@@ -15,6 +15,7 @@ from PIL import Image
 from predzoo.checkpoints import BEST, LAST, load_checkpoint
 from predzoo.cli import main
 from predzoo.data.cache import prepare
+from predzoo.data.dataset import make_loader
 from predzoo.data.fixture import VERSION
 from predzoo.errors import PluginError, PredzooError
 from predzoo.training.config import RunConfig
@@ -239,3 +240,28 @@ def test_a_checkpoint_without_the_lane_yaw_marker_warns_and_one_of_another_conve
         load_checkpoint(tmp_path / "other.pt")
     with pytest.raises(PluginError, match="lr_min_ratio"):
         RunConfig.from_dict({"lr_min_ratio": 1.5})
+
+
+@pytest.mark.parametrize(("device", "pinned"), [("cpu", False), ("cuda", True)])
+def test_batches_are_pinned_for_a_gpu_only(caches, tmp_path, monkeypatch, device, pinned):
+    """Pinned host memory makes the trainer's non-blocking copies to a GPU asynchronous (issue 10); on the
+    CPU it would only cost a copy. Checked on the loaders ``train`` builds (no GPU needed here)."""
+    import predzoo.training.trainer as trainer
+
+    built = []
+
+    class Built(Exception):
+        pass
+
+    def spy(*args, **kwargs):
+        built.append(kwargs.get("pin_memory", False))
+        if len(built) == 2:  # the training and the validation loader
+            raise Built
+        return make_loader(*args, **kwargs)
+
+    monkeypatch.setattr(trainer, "make_loader", spy)
+    with pytest.raises(Built):
+        train(TINY, *caches, tmp_path / "run", device=device)
+    assert built == [pinned, pinned]
+    loader = make_loader(torch.utils.data.TensorDataset(torch.zeros(2)), pin_memory=True)
+    assert loader.pin_memory

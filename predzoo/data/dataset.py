@@ -82,8 +82,13 @@ def make_loader(
     seed: int = 0,
     num_workers: int = 0,
     sampler: torch.utils.data.Sampler | None = None,
+    pin_memory: bool = False,
 ) -> DataLoader:
-    """A DataLoader with predzoo's collate and a seeded shuffle."""
+    """A DataLoader with predzoo's collate and a seeded shuffle.
+
+    ``pin_memory`` (for a CUDA model) collates into page-locked memory (:meth:`Batch.pin_memory`), so
+    that ``Batch.to(device)``'s non-blocking copies overlap the previous step's kernels.
+    """
     generator = torch.Generator().manual_seed(seed)
     return DataLoader(
         dataset,
@@ -94,4 +99,5 @@ def make_loader(
         num_workers=num_workers,
         generator=generator,
         persistent_workers=num_workers > 0,
+        pin_memory=pin_memory,
     )

@@ -134,8 +134,13 @@ def train(
             f"empty split: {len(train_subset)} training and {len(val_subset)} validation samples"
         )
     sampler = DistributedSampler(train_subset, num_replicas=world, rank=rank, shuffle=True, seed=run.seed)
-    loader = make_loader(train_subset, run.batch_size, sampler=sampler, num_workers=run.num_workers)
-    val_loader = make_loader(val_subset, run.batch_size, num_workers=run.num_workers)
+    # on a GPU, batches are collated into pinned memory so their copies to the device do not block;
+    # on the CPU there is nothing to copy
+    pin = device.type == "cuda"
+    loader = make_loader(
+        train_subset, run.batch_size, sampler=sampler, num_workers=run.num_workers, pin_memory=pin
+    )
+    val_loader = make_loader(val_subset, run.batch_size, num_workers=run.num_workers, pin_memory=pin)
 
     last = out / LAST
     ckpt = None
