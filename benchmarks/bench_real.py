@@ -107,6 +107,7 @@ def instrument(model: Any, timers: Timers) -> None:
     timers.wrap(dec, "route_context", "route")
     if hasattr(dec, "trajectory"):
         timers.wrap(dec.trajectory, "tail_from", "trajectory")
+        timers.wrap(dec.trajectory.head, "sampled", "trajectory")  # the first layer (this checkout on)
     timers.wrap(decoding, "batched_kmeans", "kmeans")
     timers.wrap(dec, "loss", "loss")
 
