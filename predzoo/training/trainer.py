@@ -267,9 +267,14 @@ def _stop_early(run: RunConfig, last_epoch: int, best_epoch: int, world: int, de
 
 
 def _optimizer(run: RunConfig, model: nn.Module) -> torch.optim.Optimizer:
+    """Adam (or AdamW) over all parameters at once (``foreach``): on the CPU, where torch's default is a
+    loop over the parameters, this is the same bits at ~60 % of the time (issue 10; ``fused`` is faster
+    still but rounds differently, so runs would no longer match earlier ones)."""
     if run.optimizer == "adamw_step":
-        return torch.optim.AdamW(model.parameters(), lr=run.lr, weight_decay=run.weight_decay or 1e-2)
-    return torch.optim.Adam(model.parameters(), lr=run.lr, weight_decay=run.weight_decay)
+        return torch.optim.AdamW(
+            model.parameters(), lr=run.lr, weight_decay=run.weight_decay or 1e-2, foreach=True
+        )
+    return torch.optim.Adam(model.parameters(), lr=run.lr, weight_decay=run.weight_decay, foreach=True)
 
 
 def _scheduler(
