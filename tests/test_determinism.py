@@ -128,27 +128,34 @@ def test_no_tensor_is_read_before_it_is_written(decoder):
     assert all(torch.equal(a, b) for a, b in zip(filled, plain, strict=True))
 
 
-def test_the_trainers_optimiser_steps_as_torchs_default_adam_does():
+@pytest.mark.parametrize(
+    ("optimizer", "default"),
+    [
+        ("adam", lambda params: torch.optim.Adam(params, lr=1e-3)),
+        ("adamw_step", lambda params: torch.optim.AdamW(params, lr=1e-3, weight_decay=1e-2)),
+    ],
+)
+def test_the_trainers_optimiser_steps_as_torchs_default_does(optimizer, default):
     """Finished leaderboard runs are reused by config digest, so the optimiser's implementation must not
-    change their bits: predzoo's ``foreach`` Adam (issue 10) against torch's default per-parameter loop."""
+    change their bits: predzoo's ``foreach`` Adam / AdamW (issue 10) against torch's default loop over
+    the parameters."""
     from predzoo.data.batch import collate
     from predzoo.registry import build_predictor
     from predzoo.testing import random_batch_samples
     from predzoo.training.config import RunConfig
 
     batch = collate(random_batch_samples(0, 3))
+    config = RunConfig(encoder="gat2", decoder="pgp", lr=1e-3, optimizer=optimizer)
     params = []
-    for make in (
-        lambda model: torch.optim.Adam(model.parameters(), lr=1e-3),
-        lambda model: trainer._optimizer(RunConfig(encoder="gat2", decoder="pgp", lr=1e-3), model),
-    ):
+    for make in (lambda model: default(model.parameters()), lambda model: trainer._optimizer(config, model)):
         torch.manual_seed(0)
         model = build_predictor("gat2", "pgp", train_samples=40, eval_samples=40).train()
         opt = make(model)
-        for step in range(3):
-            loss = model.loss(batch, model(batch, generator=torch.Generator().manual_seed(step)))["total"]
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+        with deterministic_kernels("cpu"):
+            for step in range(3):
+                loss = model.loss(batch, model(batch, generator=torch.Generator().manual_seed(step)))["total"]
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
         params.append([p.detach() for p in model.parameters()])
     assert all(torch.equal(a, b) for a, b in zip(*params, strict=True))

@@ -86,10 +86,16 @@ def test_resume_after_a_kill_ends_exactly_like_an_uninterrupted_run(caches, unin
     assert load_checkpoint(out / LAST)["epoch"] == 0
     with pytest.raises(PredzooError, match="--resume"):
         train(TINY, *caches, out)
+    # a checkpoint from before the optimiser ran over all parameters at once: resumed, it does again
+    ckpt = torch.load(out / LAST, weights_only=False)
+    for group in ckpt["optimizer"]["param_groups"]:
+        group["foreach"] = None
+    torch.save(ckpt, out / LAST)
     resumed = train(TINY, *caches, out, resume=True)
     assert resumed.history == result.history
     a, b = load_checkpoint(out / LAST)["model"], load_checkpoint(full_out / LAST)["model"]
     assert all(torch.equal(a[k], b[k]) for k in a)
+    assert all(g["foreach"] is True for g in load_checkpoint(out / LAST)["optimizer"]["param_groups"])
 
 
 def test_a_checkpoint_of_another_model_is_refused(caches, uninterrupted):
