@@ -68,9 +68,9 @@ class GoalsLVDecoder(SamplingDecoder):
         # that differs per sample, is added into each sample's copy of its goal's row (padded nodes'
         # rows are never looked up: their goal probability is 0)
         n = enc.nodes.shape[1]
-        owner = torch.arange(b, device=goals.device).repeat_interleave(n)
+        batch = torch.arange(b, device=goals.device)
         z = latent_samples(b, s, c.latent_dim, context, generator)
-        rows = goals + torch.arange(b, device=goals.device)[:, None] * n
+        owner, rows = batch.repeat_interleave(n), goals + batch[:, None] * n
         shared = {0: (enc.motion, owner), 1: (context, owner), 3: (enc.nodes.reshape(b * n, -1), None)}
         pre = head.sampled(shared, rows, {2: z})
         samples = self.trajectory.tail_from(pre, overwrite=True).view(b, s, c.future_steps, 2)

@@ -157,7 +157,7 @@ def train(
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         for group in optimizer.param_groups:  # a checkpoint's groups carry its (maybe older) setting
-            group["foreach"] = True
+            group.update(_OPTIMIZER_IMPLEMENTATION)
         if scheduler is not None and ckpt.get("scheduler"):
             scheduler.load_state_dict(ckpt["scheduler"])
         start_epoch, best_metric, best_epoch = ckpt["epoch"] + 1, ckpt["best_metric"], ckpt["best_epoch"]
@@ -268,15 +268,17 @@ def _stop_early(run: RunConfig, last_epoch: int, best_epoch: int, world: int, de
     return stop
 
 
+#: Adam (or AdamW) over all parameters at once: on the CPU, where torch's default is a loop over the
+#: parameters, this is the same bits at ~60 % of the time (issue 10; ``fused`` is faster still but rounds
+#: differently, so runs would no longer match earlier ones)
+_OPTIMIZER_IMPLEMENTATION = {"foreach": True}
+
+
 def _optimizer(run: RunConfig, model: nn.Module) -> torch.optim.Optimizer:
-    """Adam (or AdamW) over all parameters at once (``foreach``): on the CPU, where torch's default is a
-    loop over the parameters, this is the same bits at ~60 % of the time (issue 10; ``fused`` is faster
-    still but rounds differently, so runs would no longer match earlier ones)."""
+    params, impl = model.parameters(), _OPTIMIZER_IMPLEMENTATION
     if run.optimizer == "adamw_step":
-        return torch.optim.AdamW(
-            model.parameters(), lr=run.lr, weight_decay=run.weight_decay or 1e-2, foreach=True
-        )
-    return torch.optim.Adam(model.parameters(), lr=run.lr, weight_decay=run.weight_decay, foreach=True)
+        return torch.optim.AdamW(params, lr=run.lr, weight_decay=run.weight_decay or 1e-2, **impl)
+    return torch.optim.Adam(params, lr=run.lr, weight_decay=run.weight_decay, **impl)
 
 
 def _scheduler(
