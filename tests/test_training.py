@@ -213,8 +213,8 @@ def test_schedule_summary_names_epochs_rate_schedule_and_samples():
 def test_a_cosine_run_resumed_after_a_kill_follows_the_same_rates(caches, tmp_path):
     run = RunConfig(**{**TINY.to_dict(), "lr": 1e-3, "lr_schedule": "cosine"})
     full = train(run, *caches, tmp_path / "full")
-    rates = [h["lr"] for h in full.history]
-    assert all(a > b for a, b in itertools.pairwise([1e-3, *rates])), rates
+    rates = [h["lr"] for h in full.history]  # each epoch's own rate: the first is the initial one
+    assert rates[0] == 1e-3 and all(a > b for a, b in itertools.pairwise(rates)), rates
 
     def kill_after_first_epoch(event):
         if event["event"] == "epoch" and event["epoch"] == 0:

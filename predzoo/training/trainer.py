@@ -184,6 +184,7 @@ def train(
         sums: dict[str, float] = {}
         seen = 0
         epoch_t0 = time.perf_counter()
+        lr = optimizer.param_groups[0]["lr"]  # this epoch's rate (the scheduler steps after it)
         for step, batch in enumerate(loader):
             batch = batch.to(device)
             losses = step_module(batch, step_generator(run.seed, epoch, step, rank))
@@ -220,7 +221,7 @@ def train(
             improved = metrics[SELECT_METRIC] < best_metric
             if improved:
                 best_metric, best_epoch = metrics[SELECT_METRIC], epoch
-            record["lr"] = optimizer.param_groups[0]["lr"]
+            record["lr"] = lr
             history.append(record)
             ckpt = {
                 "model": model.state_dict(),
