@@ -271,3 +271,24 @@ def test_batches_are_pinned_for_a_gpu_only(caches, tmp_path, monkeypatch, device
     assert built == [pinned, pinned]
     loader = make_loader(torch.utils.data.TensorDataset(torch.zeros(2)), pin_memory=True)
     assert loader.pin_memory
+
+
+@pytest.mark.parametrize(("device", "pinned"), [("cpu", False), ("cuda", True)])
+def test_scoring_batches_are_pinned_for_a_gpu_only(caches, monkeypatch, device, pinned):
+    """The scoring loop of ``run``, ``evaluate`` and the leaderboard collates like training's loaders."""
+    import predzoo.evaluation.report as report
+    from predzoo.data.dataset import CacheDataset
+
+    built = []
+
+    class Built(Exception):
+        pass
+
+    def spy(*args, **kwargs):
+        built.append(kwargs.get("pin_memory", False))
+        raise Built
+
+    monkeypatch.setattr(report, "make_loader", spy)
+    with pytest.raises(Built):
+        report.score(None, CacheDataset(caches[1]), 0, device=device)
+    assert built == [pinned]

@@ -65,7 +65,8 @@ def score(
     """
     from predzoo.reports.plots import plot_sample
 
-    loader = make_loader(dataset, batch_size)
+    # on a GPU, collated into pinned memory so the copies to the device do not block (as in training)
+    loader = make_loader(dataset, batch_size, pin_memory=torch.device(device).type == "cuda")
     hz = dataset.config.frequency_hz
     acc = MetricAccumulator(maps=maps, frequency_hz=hz)
     base = MetricAccumulator(maps=maps, frequency_hz=hz) if baseline else None
