@@ -106,8 +106,11 @@ def instrument(model: Any, timers: Timers) -> None:
     timers.wrap(plugin, "sample_traversals", "sampling")
     timers.wrap(dec, "route_context", "route")
     if hasattr(dec, "trajectory"):
-        timers.wrap(dec.trajectory, "tail_from", "trajectory")
-        timers.wrap(dec.trajectory.head, "sampled", "trajectory")  # the first layer (this checkout on)
+        if hasattr(dec.trajectory, "sampled"):  # the whole MLP in one call (this checkout on)
+            timers.wrap(dec.trajectory, "sampled", "trajectory")
+        else:  # older checkouts: the first layer, then the rest
+            timers.wrap(dec.trajectory, "tail_from", "trajectory")
+            timers.wrap(dec.trajectory.head, "sampled", "trajectory")
     timers.wrap(decoding, "batched_kmeans", "kmeans")
     timers.wrap(dec, "loss", "loss")
 

@@ -272,3 +272,36 @@ def test_samples_equal_the_mlp_on_concatenated_inputs(decoder, batch):
             assert all(g is None or not g.any() for g in (a, b))
             continue
         torch.testing.assert_close(a, b, rtol=0, atol=1e-4, msg=lambda m, p=p: f"{tuple(p.shape)}: {m}")
+
+
+@pytest.mark.parametrize("rows", [0, 1, 63, 200, 256])
+def test_concat_mlp_sampled_without_autograd_in_chunks_gives_the_same_bits(rows, monkeypatch):
+    """Inference runs the samples through in chunks (issue 10); the bits are those of the whole pass."""
+    import predzoo.model.layers as layers
+
+    monkeypatch.setattr(layers, "SAMPLED_CHUNK", 64)  # 200 rows: 3 chunks of 66-67; 63: one
+    torch.manual_seed(0)
+    mlp = ConcatMLP([3, 4, 2], [8, 8, 5])  # two hidden layers: the whole tail runs per chunk
+    shared, routes, z = torch.randn(2, 3), torch.randn(5, 4), torch.randn(rows, 2)
+    owner, index = torch.tensor([0, 0, 1, 1, 1]), torch.randint(0, 5, (rows,))
+    whole = mlp.sampled({0: (shared, owner), 1: (routes, None)}, index, {2: z})
+    with torch.no_grad():
+        chunked = mlp.sampled({0: (shared, owner), 1: (routes, None)}, index, {2: z})
+    assert chunked.shape == whole.shape == (rows, 5)
+    assert torch.equal(chunked, whole)
+    assert torch.equal(whole, mlp(shared[owner[index]], routes[index], z))
+    with torch.no_grad(), pytest.raises(ValueError, match="once each"):
+        mlp.sampled({0: (shared, owner)}, index, {2: z})
+
+
+@pytest.mark.parametrize("decoder", sorted(SAMPLING))
+def test_predictions_without_autograd_are_the_bits_of_the_autograd_pass(decoder, batch, monkeypatch):
+    import predzoo.model.layers as layers
+
+    monkeypatch.setattr(layers, "SAMPLED_CHUNK", 32)  # 40 samples × 3 targets: 3 chunks
+    model = small_model("gat2", decoder).eval()
+    with torch.no_grad():
+        chunked = model(batch, generator=torch.Generator().manual_seed(3))
+    whole = model(batch, generator=torch.Generator().manual_seed(3))
+    for name in ("samples", "traj", "probs"):
+        assert torch.equal(getattr(chunked, name), getattr(whole, name).detach()), name

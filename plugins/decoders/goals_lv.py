@@ -63,7 +63,6 @@ class GoalsLVDecoder(SamplingDecoder):
             gt = ground_truth_goals(targets.gt_edges, b)[:, None]
             goals = torch.where(gt >= 0, gt.expand(b, s), goals)
         context = self.attention(enc.motion, enc.nodes, enc.node_mask)
-        head = self.trajectory.head
         # h_motion, C and the goal's encoding are summed once per (batch element, node); z, the one part
         # that differs per sample, is added into each sample's copy of its goal's row (padded nodes'
         # rows are never looked up: their goal probability is 0)
@@ -72,8 +71,7 @@ class GoalsLVDecoder(SamplingDecoder):
         z = latent_samples(b, s, c.latent_dim, context, generator)
         owner, rows = batch.repeat_interleave(n), goals + batch[:, None] * n
         shared = {0: (enc.motion, owner), 1: (context, owner), 3: (enc.nodes.reshape(b * n, -1), None)}
-        pre = head.sampled(shared, rows, {2: z})
-        samples = self.trajectory.tail_from(pre, overwrite=True).view(b, s, c.future_steps, 2)
+        samples = self.trajectory.sampled(shared, rows, {2: z}).view(b, s, c.future_steps, 2)
         pred = self.summarise(samples, generator, enc)
         pred.aux.update(goal_log_probs=goal_log_probs, goals=goals)
         return pred

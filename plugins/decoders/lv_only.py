@@ -42,11 +42,9 @@ class LVOnlyDecoder(SamplingDecoder):
         b, s = enc.batch_size, self.num_samples()
         context = self.attention(enc.motion, enc.nodes, enc.node_mask)
         z = latent_samples(b, s, c.latent_dim, context, generator)
-        head = self.trajectory.head
         # h_motion and C summed once per target; z added into each sample's copy of that row
         rows = torch.arange(b, device=z.device).repeat_interleave(s)
-        pre = head.sampled({0: (enc.motion, None), 1: (context, None)}, rows, {2: z})
-        samples = self.trajectory.tail_from(pre, overwrite=True)
+        samples = self.trajectory.sampled({0: (enc.motion, None), 1: (context, None)}, rows, {2: z})
         return self.summarise(samples.view(b, s, c.future_steps, 2), generator, enc)
 
 

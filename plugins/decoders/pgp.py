@@ -87,12 +87,11 @@ class PGPDecoder(SamplingDecoder):
                 sampled = sample_traversals(policy, enc.start_node_mask, s, c.horizon, generator)
                 traversals = torch.where(known, traversals, sampled)
         context, owner, inverse = self.route_context(enc, traversals)
-        head = self.trajectory.head
         # h_motion and C are summed once per distinct route; z, the one part that differs per sample,
         # is added into each sample's copy of its route's row
         per_sample = {2: latent_samples(b, s, self.latent_dim, context, generator)} if self.latent_dim else {}
-        pre = head.sampled({0: (enc.motion, owner), 1: (context, None)}, inverse, per_sample)
-        samples = self.trajectory.tail_from(pre, overwrite=True).view(b, s, c.future_steps, 2)
+        shared = {0: (enc.motion, owner), 1: (context, None)}
+        samples = self.trajectory.sampled(shared, inverse, per_sample).view(b, s, c.future_steps, 2)
         pred = self.summarise(samples, generator, enc)
         pred.traversals = traversals
         pred.aux["policy"] = policy

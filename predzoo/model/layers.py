@@ -192,14 +192,27 @@ class ConcatLinear(nn.Module):
         only in the latent z, so the sum over parts is made per shared row, and the ``(R × out_dim)``
         tensor is written once, not once per part and per sum.
         """
-        per_row = per_row or {}
+        per_row = self.check_parts(shared, per_row)
+        out = self._table(shared).index_select(0, index.reshape(-1))
+        return self.add_per_row(out, per_row)
+
+    def check_parts(
+        self, shared: Mapping[int, tuple[Tensor, Tensor | None]], per_row: Mapping[int, Tensor] | None
+    ) -> dict[int, Tensor]:
+        """``per_row`` as a dict, after checking that every part is given once and each per-row part has
+        this layer's width for it."""
+        per_row = dict(per_row or {})
         given = sorted([*shared, *per_row])
         if given != list(range(len(self.in_dims))):
             raise ValueError(f"{self!r} takes parts {list(range(len(self.in_dims)))} once each, got {given}")
-        out = self._table(shared).index_select(0, index.reshape(-1))
         for i, x in per_row.items():
             if x.shape[-1] != self.in_dims[i]:
                 raise ValueError(f"{self!r}: part {i} has {x.shape[-1]} features, expected {self.in_dims[i]}")
+        return per_row
+
+    def add_per_row(self, out: Tensor, per_row: Mapping[int, Tensor]) -> Tensor:
+        """``out`` (rows looked up from the table) with each per-row part's projection added in place."""
+        for i, x in per_row.items():
             out.addmm_(x.reshape(out.shape[0], self.in_dims[i]), self.weight_of(i).T)
         return out
 
@@ -227,6 +240,10 @@ class ConcatLinear(nn.Module):
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({'+'.join(map(str, self.in_dims))}, {self.linear.out_features})"
+
+
+#: rows per chunk of :meth:`ConcatMLP.sampled` without autograd: a (2,048 × 128) float32 buffer is 1 MiB
+SAMPLED_CHUNK = 2048
 
 
 class ConcatMLP(nn.Module):
@@ -259,6 +276,39 @@ class ConcatMLP(nn.Module):
         for layer in layers:
             pre = layer(pre)
         return pre
+
+    def sampled(
+        self,
+        shared: Mapping[int, tuple[Tensor, Tensor | None]],
+        index: Tensor,
+        per_row: Mapping[int, Tensor] | None = None,
+    ) -> Tensor:
+        """``(R, dims[-1])`` the MLP on R samples that share some parts and differ in others: the head's
+        :meth:`ConcatLinear.sampled`, then :meth:`tail_from` in place.
+
+        Without autograd (validation, evaluation) the samples go through in equal chunks of at least
+        :data:`SAMPLED_CHUNK` rows, the first layer's rows written into one reused buffer: it saves the
+        one ``(R × 128)`` pre-activation (16 MB of fresh pages for 32 targets × 1,000 samples) that every
+        batch wrote and read back. Each row's arithmetic is the same; the bits are too wherever the
+        BLAS picks its kernel independently of the number of rows (MKL here: for 12 rows or more).
+        """
+        head = self.head
+        if torch.is_grad_enabled():
+            return self.tail_from(head.sampled(shared, index, per_row), overwrite=True)
+        per_row = head.check_parts(shared, per_row)
+        table, index = head._table(shared), index.reshape(-1)
+        rows = index.shape[0]
+        per_row = {i: x.reshape(rows, self.head.in_dims[i]) for i, x in per_row.items()}
+        width = self.tail[-1].out_features if len(self.tail) else head.linear.out_features
+        out = table.new_empty(rows, width)
+        # equal chunks of SAMPLED_CHUNK rows or more: no chunk small enough for a BLAS's small-matrix path
+        bounds = torch.linspace(0, rows, max(1, rows // SAMPLED_CHUNK) + 1).round().long().tolist()
+        buffer = table.new_empty(max(b - a for a, b in itertools.pairwise(bounds)), table.shape[1])
+        for start, stop in itertools.pairwise(bounds):
+            pre = torch.index_select(table, 0, index[start:stop], out=buffer[: stop - start])
+            pre = head.add_per_row(pre, {i: x[start:stop] for i, x in per_row.items()})
+            out[start:stop] = self.tail_from(pre, overwrite=True)
+        return out
 
     def forward(self, *parts: Tensor) -> Tensor:
         return self.tail_from(self.head(*parts))
