@@ -290,7 +290,7 @@ class ConcatMLP(nn.Module):
         :data:`SAMPLED_CHUNK` rows, the first layer's rows written into one reused buffer: it saves the
         one ``(R × 128)`` pre-activation (16 MB of fresh pages for 32 targets × 1,000 samples) that every
         batch wrote and read back. Each row's arithmetic is the same; the bits are too wherever the
-        BLAS picks its kernel independently of the number of rows (MKL here: for 12 rows or more).
+        BLAS picks its kernel independently of the number of rows (on this machine: for 12 rows or more).
         """
         head = self.head
         if torch.is_grad_enabled():
