@@ -140,6 +140,12 @@ def sinusoidal_positions(length: int, dim: int, device: torch.device | None = No
     return out
 
 
+#: parts of a :class:`ConcatLinear` given where they live: ``{part: (x, index of each row into x, or None)}``
+SharedParts = Mapping[int, tuple[Tensor, Tensor | None]]
+#: parts given per row: ``{part: x}``
+RowParts = Mapping[int, Tensor]
+
+
 class ConcatLinear(nn.Module):
     """``Linear(concat(x_1, ..., x_n))`` without materialising the concatenation.
 
@@ -175,12 +181,7 @@ class ConcatLinear(nn.Module):
             raise ValueError(f"{self!r} takes {len(self.in_dims)} inputs, got {len(parts)}")
         return self._table(dict(enumerate(parts)))
 
-    def sampled(
-        self,
-        shared: Mapping[int, tuple[Tensor, Tensor | None]],
-        index: Tensor,
-        per_row: Mapping[int, Tensor] | None = None,
-    ) -> Tensor:
+    def sampled(self, shared: SharedParts, index: Tensor, per_row: RowParts | None = None) -> Tensor:
         """``(R, out_dim)`` the layer on R rows (samples) that share some parts and differ in others.
 
         The ``shared`` parts ``{i: (x_i, index_i)}`` and the bias are summed once per row of a table, as
@@ -196,9 +197,7 @@ class ConcatLinear(nn.Module):
         out = self._table(shared).index_select(0, index.reshape(-1))
         return self.add_per_row(out, per_row)
 
-    def check_parts(
-        self, shared: Mapping[int, tuple[Tensor, Tensor | None]], per_row: Mapping[int, Tensor] | None
-    ) -> dict[int, Tensor]:
+    def check_parts(self, shared: SharedParts, per_row: RowParts | None) -> dict[int, Tensor]:
         """``per_row`` as a dict, after checking that every part is given once and each per-row part has
         this layer's width for it."""
         per_row = dict(per_row or {})
@@ -210,13 +209,13 @@ class ConcatLinear(nn.Module):
                 raise ValueError(f"{self!r}: part {i} has {x.shape[-1]} features, expected {self.in_dims[i]}")
         return per_row
 
-    def add_per_row(self, out: Tensor, per_row: Mapping[int, Tensor]) -> Tensor:
+    def add_per_row(self, out: Tensor, per_row: RowParts) -> Tensor:
         """``out`` (rows looked up from the table) with each per-row part's projection added in place."""
         for i, x in per_row.items():
             out.addmm_(x.reshape(out.shape[0], self.in_dims[i]), self.weight_of(i).T)
         return out
 
-    def _table(self, parts: Mapping[int, tuple[Tensor, Tensor | None]]) -> Tensor:
+    def _table(self, parts: SharedParts) -> Tensor:
         """Bias plus the ``parts`` projected where they live and gathered, accumulated in place into the
         first of them (one ``(rows × out_dim)`` tensor, not one per part and per sum), in the order of
         the parts' indices: ``bias + x_0 + x_1 + …``, the digits of the broadcast sum."""
@@ -277,12 +276,7 @@ class ConcatMLP(nn.Module):
             pre = layer(pre)
         return pre
 
-    def sampled(
-        self,
-        shared: Mapping[int, tuple[Tensor, Tensor | None]],
-        index: Tensor,
-        per_row: Mapping[int, Tensor] | None = None,
-    ) -> Tensor:
+    def sampled(self, shared: SharedParts, index: Tensor, per_row: RowParts | None = None) -> Tensor:
         """``(R, dims[-1])`` the MLP on R samples that share some parts and differ in others: the head's
         :meth:`ConcatLinear.sampled`, then :meth:`tail_from` in place.
 
