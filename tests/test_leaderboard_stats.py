@@ -132,3 +132,19 @@ def test_an_interval_with_nothing_to_measure_it_by_is_null_in_json():
     assert d.estimate == 0.5 and math.isinf(d.high)
     assert d.bounds() == [0.5, None, None]
     assert json.loads(json.dumps(d.bounds(), allow_nan=False)) == [0.5, None, None]
+
+
+def test_no_spread_decides_nothing_and_a_nan_target_is_left_out():
+    """Two seeds a row with identical values and a constant per-target gap (a collapsed model) give no
+    spread to measure: the interval is unbounded, the verdict inconclusive, not a zero-width "holds"."""
+    a, b = np.full((2, 4), 0.5), np.full((2, 4), 0.4)
+    d = paired_interval(a, b)
+    assert d.estimate == pytest.approx(0.1) and math.isinf(d.low) and math.isinf(d.high)
+    assert verdict(d, +1) == INCONCLUSIVE
+    rng = np.random.default_rng(3)
+    a, b = synthetic(rng, 3, 1.0)
+    with_nan = a.copy()
+    with_nan[1, 7] = np.nan  # one seed's value of target 7
+    d, kept = paired_interval(with_nan, b), paired_interval(np.delete(a, 7, 1), np.delete(b, 7, 1))
+    assert (d.estimate, d.low, d.high, d.targets) == (kept.estimate, kept.low, kept.high, kept.targets)
+    assert math.isnan(paired_interval(np.full((2, 2), np.nan), b[:, :2]).estimate)

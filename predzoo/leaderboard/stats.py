@@ -23,9 +23,12 @@ survives both:
   nothing about the method (see :data:`MIN_SEEDS`).
 
 Each interval is a 95 % interval on its own (no correction for the number of comparisons): of twenty
-comparisons of equal rows, about one will look decided. The interval errs wide rather than narrow: the
-seed-by-target part of the noise is in both the seed term and the target term (simulated coverage
-96–99.5 % with 2–3 seeds a row).
+comparisons of equal rows, about one will look decided. The seed-by-target part of the noise is in both
+the seed term and the target term, so where it dominates the interval errs wide (simulated coverage
+96–99.5 % with 2–3 seeds a row); where training noise dominates, with 2 seeds, coverage is Welch's,
+a little under 95 % (93–94.5 % in an independent review's simulations). A target with a non-finite
+value in any seed of either row is left out of the comparison, and a comparison without any spread
+(identical seeds and a constant per-target gap) decides nothing: its interval is unbounded.
 """
 
 from __future__ import annotations
@@ -101,7 +104,11 @@ def paired_interval(a: np.ndarray, b: np.ndarray, *, level: float = LEVEL) -> Di
         raise ValueError(
             f"a paired comparison needs the same targets on both sides, got {a.shape} and {b.shape}"
         )
+    finite = np.isfinite(a).all(0) & np.isfinite(b).all(0)  # a target with a NaN on either side is left out
+    a, b = a[:, finite], b[:, finite]
     (sa, n), sb = a.shape, b.shape[0]
+    if n == 0:
+        return Difference(math.nan, math.nan, math.nan, (sa, sb), 0)
     parts: list[tuple[float, float]] = []  # (variance of the estimate, its degrees of freedom)
     for x, s in ((a, sa), (b, sb)):
         if s > 1:
@@ -111,8 +118,8 @@ def paired_interval(a: np.ndarray, b: np.ndarray, *, level: float = LEVEL) -> Di
         parts.append((float(d.var(ddof=1)) / n, n - 1.0))
     var = sum(v for v, _ in parts)
     est = float(a.mean() - b.mean())
-    if var <= 0:  # identical rows, or one value a side: no spread to measure
-        half = 0.0 if parts else math.inf
+    if var <= 0:  # one value a side, or seeds and targets without any spread: nothing to decide by
+        half = math.inf
     else:
         df = var**2 / sum(v**2 / k for v, k in parts if v > 0)
         half = t_quantile(max(1.0, df)) * math.sqrt(var)
