@@ -13,7 +13,8 @@ its backward was the largest single cost of a training step (issue 10). This sca
   time in one loop, accumulating the weight gradients step by step.
 
 The arithmetic is ``nn.GRU``'s (PyTorch's gate order r, z, n; ``n = tanh(W_in x + b_in + r ⊙ (W_hn h +
-b_hn))``, ``h' = (1 − z) ⊙ n + z ⊙ h``) with the module's own parameters, so checkpoints are unchanged;
+b_hn))``, ``h' = (1 − z) ⊙ n + z ⊙ h``, tanh taken as 2σ(2x) − 1, which is faster on the CPU) with the
+module's own parameters, so checkpoints are unchanged;
 ``tests/test_gru_scan.py`` checks outputs and gradients against ``nn.GRU``. Off the CPU the encoder
 keeps ``nn.GRU`` (cuDNN's fused GRU on CUDA), which this scan does not beat.
 """
@@ -56,7 +57,7 @@ def _scan(
         torch.addmm(b_hh, prev, w_hh.t(), out=gh[:m])
         rz = torch.add(gi[:m, : 2 * hidden], gh[:m, : 2 * hidden], out=scratch[:m, : 2 * hidden]).sigmoid_()
         cand = scratch[:m, 2 * hidden :]
-        torch.addcmul(gi[:m, 2 * hidden :], rz[:, :hidden], gh[:m, 2 * hidden :], out=cand).tanh_()
+        _tanh_(torch.addcmul(gi[:m, 2 * hidden :], rz[:, :hidden], gh[:m, 2 * hidden :], out=cand))
         diff = torch.sub(prev, cand, out=gh[:m, :hidden])
         prev.copy_(torch.addcmul(cand, rz[:, hidden:], diff, out=gh[:m, hidden : 2 * hidden]))
         start += m
@@ -94,7 +95,7 @@ class _GRUScan(torch.autograd.Function):
             torch.addmm(b_hh, prev, w_hh.t(), out=gh[:m])
             r_z = torch.add(gi[:m, : 2 * hidden], gh[:m, : 2 * hidden], out=rz[rows]).sigmoid_()
             n_ = torch.addcmul(gi[:m, 2 * hidden :], r_z[:, :hidden], gh[:m, 2 * hidden :], out=cand[:m])
-            n_.tanh_()
+            _tanh_(n_)
             torch.addcmul(one, n_, n_, value=-1.0, out=d_tanh[rows])
             dg = torch.addcmul(r_z, r_z, r_z, value=-1.0, out=d_gate[rows])  # sigmoid' = s (1 − s)
             dg[:, :hidden].mul_(gh[:m, 2 * hidden :])  # r scales W_hn h + b_hn
@@ -138,6 +139,12 @@ class _GRUScan(torch.autograd.Function):
                 torch.mm(d_gi[:m], w_ih, out=d_x[rows])
             torch.addmm(gz[:m], d_gh[:m], w_hh, out=dh[:m])
         return d_x, None, d_w_ih, d_b_ih, d_w_hh, d_b_hh
+
+
+def _tanh_(x: Tensor) -> Tensor:
+    """``tanh`` in place, as ``2 σ(2x) − 1``: on the CPU torch's ``tanh_`` takes 2.5× as long as these four
+    kernels (293 against 118 µs on a lane-node step's 2,852 × 32 states, 1 thread), within 2e-7 of it."""
+    return x.mul_(2.0).sigmoid_().mul_(2.0).sub_(1.0)
 
 
 def _starts(batch_sizes: list[int]) -> list[int]:
