@@ -296,7 +296,8 @@ class ConcatMLP(nn.Module):
         width = self.tail[-1].out_features if len(self.tail) else head.linear.out_features
         out = table.new_empty(rows, width)
         # equal chunks of SAMPLED_CHUNK rows or more: no chunk small enough for a BLAS's small-matrix path
-        bounds = torch.linspace(0, rows, max(1, rows // SAMPLED_CHUNK) + 1).round().long().tolist()
+        chunks = max(1, rows // SAMPLED_CHUNK)
+        bounds = [rows * i // chunks for i in range(chunks + 1)]  # integers: exact at any size
         buffer = table.new_empty(max(b - a for a, b in itertools.pairwise(bounds)), table.shape[1])
         for start, stop in itertools.pairwise(bounds):
             pre = torch.index_select(table, 0, index[start:stop], out=buffer[: stop - start])
