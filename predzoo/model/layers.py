@@ -292,7 +292,7 @@ class ConcatMLP(nn.Module):
         per_row = head.check_parts(shared, per_row)
         table, index = head._table(shared), index.reshape(-1)
         rows = index.shape[0]
-        per_row = {i: x.reshape(rows, self.head.in_dims[i]) for i, x in per_row.items()}
+        per_row = {i: x.reshape(rows, head.in_dims[i]) for i, x in per_row.items()}
         width = self.tail[-1].out_features if len(self.tail) else head.linear.out_features
         out = table.new_empty(rows, width)
         # equal chunks of SAMPLED_CHUNK rows or more: no chunk small enough for a BLAS's small-matrix path
