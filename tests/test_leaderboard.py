@@ -728,7 +728,7 @@ def test_ray_executor_gives_the_process_pools_numbers_reuses_and_reports_failure
     assert {r.name for r in again if r.state == "failed"} == {r.name for r in records if r.state == "failed"}
 
 
-def test_the_standard_budget_trains_three_seeds_with_a_cosine_schedule(
+def test_the_standard_and_short_budgets_train_three_seeds_with_a_cosine_schedule(
     env, data, fixture_root, registry, tmp_path, capsys
 ):
     base = ["leaderboard", "--registry", str(registry), "--dataroot", str(fixture_root), "--version", VERSION]
@@ -741,14 +741,12 @@ def test_the_standard_budget_trains_three_seeds_with_a_cosine_schedule(
     assert main([*base, "--budget", "standard", "--seeds", "2"]) == 0
     out = capsys.readouterr().out
     assert "gat2-pgp-seed1" in out and "seed2" not in out
-    config = (
-        build_plan(data, budget="standard", registry=ROOT / "registry.toml", extra_rows=[]).runs[0].config
-    )
-    assert (
-        config["lr_schedule"] == "cosine"
-        and config["pretrain_epochs"] == 8
-        and config["finetune_epochs"] == 22
-    )
+    assert main([*base, "--budget", "short"]) == 0
+    assert "gat2-pgp-seed2" in capsys.readouterr().out
+    for name, epochs in {"standard": (16, 44), "short": (8, 22)}.items():
+        config = build_plan(data, budget=name, registry=ROOT / "registry.toml", extra_rows=[]).runs[0].config
+        assert config["lr_schedule"] == "cosine"
+        assert (config["pretrain_epochs"], config["finetune_epochs"]) == epochs
 
 
 def test_a_run_finished_before_a_field_existed_counts_as_finished(tmp_path):

@@ -58,7 +58,7 @@ def test_a_finished_run_is_not_overwritten_and_resume_reuses_it(finished, capsys
         (["--decoder", "pgpp"], "did you mean 'pgp'?"),
         (
             ["--budget", "quik"],
-            "unknown budget 'quik' (known: full, paper, quick, standard, tiny); did you mean 'quick'?",
+            "unknown budget 'quik' (known: full, paper, quick, short, standard, tiny); did you mean 'quick'?",
         ),
         (["--preset", "ful"], "unknown SUMO-town preset 'ful'"),
         (["--device", "cuda:7"], "device 'cuda:7'"),
@@ -81,19 +81,19 @@ def test_debug_shows_the_traceback(tmp_path, monkeypatch):
         main(["--debug", "run", "--encoder", "nope"])
 
 
-def test_run_trains_the_standard_budget_by_default_the_leaderboards_gat2_pgp(tmp_path):
-    """The main job's default is the converged budget, and exactly the configuration the
-    committed leaderboard trains for gat2 + pgp (so the README may quote the leaderboard's seeds for it)."""
+def test_run_trains_the_short_budget_by_default_the_short_leaderboards_gat2_pgp(tmp_path):
+    """The main job's default is the leaderboard's schedule at half its epochs, and exactly the
+    configuration the short leaderboard trains for gat2 + pgp (so the README may quote its seeds for it)."""
     from predzoo.checkpoints import with_cache_horizon
     from predzoo.cli import build_parser
     from predzoo.commands.run import run_config_from_args
     from predzoo.leaderboard.plan import DataSpec, build_plan
 
     args = build_parser().parse_args(["run", "--encoder", "gat2", "--decoder", "pgp"])
-    assert args.budget == "standard"
+    assert args.budget == "short"
     mine = with_cache_horizon(run_config_from_args(args), 12)
     data = DataSpec(str(tmp_path), "v1.0-trainval", "train", "train_val", "val", "quick")
-    plan = build_plan(data, tables=["encoder"], budget="standard", seeds=3)
+    plan = build_plan(data, tables=["encoder"], budget="short", seeds=3)
     (theirs,) = [r for r in plan.runs if (r.encoder, r.decoder, r.seed) == ("gat2", "pgp", 0)]
     assert mine.digest() == theirs.digest
     assert (mine.pretrain_epochs, mine.finetune_epochs, mine.lr_schedule) == (8, 22, "cosine")

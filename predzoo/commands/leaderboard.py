@@ -59,15 +59,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--budget",
         default="quick",
-        help="training budget: tiny (smoke test), quick (2 CPU cores), standard (the committed tables, "
-        "3 seeds), full (workstation), "
+        help="training budget: tiny (smoke test), quick (2 CPU cores), short (8 + 22 epochs, 3 seeds), "
+        "standard (16 + 44 epochs, the committed tables, 3 seeds), full (workstation), "
         "paper (the paper's schedule, for real nuScenes on a GPU); default quick",
     )
     p.add_argument(
         "--seeds",
         type=int,
         default=None,
-        help="seeds per combination (default 3 for the standard budget, else 1); cells show mean ± 95 %% "
+        help="seeds per combination (default 3 for the short and standard budgets, else 1); cells show mean ± 95 %% "
         "interval, and comparisons decide only with 2 or more",
     )
     p.add_argument("--seed", type=int, default=0, help="first seed (default 0)")

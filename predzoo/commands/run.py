@@ -44,7 +44,8 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--budget",
         default=RUN_DEFAULT,
-        help=f"training budget: {', '.join(BUDGETS)} (default {RUN_DEFAULT}; quick for a first look in minutes)",
+        help=f"training budget: {', '.join(BUDGETS)} (default {RUN_DEFAULT}; quick for a first look in minutes, "
+        "standard for the leaderboard's 16 + 44 epochs)",
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--pretrain-epochs", type=int, default=None)

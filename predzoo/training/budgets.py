@@ -1,11 +1,12 @@
 """Named training budgets: how long a run trains, chosen to fit the machine and the data.
 
 ``tiny`` is a smoke test; ``quick`` a first look in a few minutes on 2 CPU cores, not converged;
-``standard`` (:data:`RUN_DEFAULT`, what ``predzoo run`` trains unless told otherwise) is chosen from
-learning curves on SUMO-town quick to fit the leaderboard's 33 runs in about 3 hours on 2 CPU cores, and
-is the budget of the committed leaderboard tables (gat2 + pgp: minADE_10 1.47–1.50 over three seeds).
-It does not fully converge PGP: twice its epochs gave 1.43 on the same seed (``benchmarks/RESULTS.md``,
-"Does 30 epochs converge?");
+``short`` (:data:`RUN_DEFAULT`, what ``predzoo run`` trains unless told otherwise: about 8 minutes on 2
+CPU cores) is half a cosine over 8 + 22 epochs, close to converged but not there: PGP still gains about
+5 % of minADE_10 after it, more than its seeds spread (``benchmarks/RESULTS.md``, "Does 30 epochs
+converge?"); it trained the first 3-seed tables (``docs/leaderboard-short/``);
+``standard`` is the leaderboard's: the same cosine over 16 + 44 epochs, chosen from learning curves on
+SUMO-town quick so that PGP's validation curves flatten, 3 seeds by default (``docs/leaderboard/``);
 ``full`` is for SUMO-town full on a workstation; ``paper`` is exactly the paper's schedule, for real
 nuScenes on a GPU (appendix A.5-A.6: Adam at 1e-4, batch 32, 100 pre-training + 100 fine-tuning epochs,
 200 trajectory samples in training; 1000 at evaluation, as the reference).
@@ -13,7 +14,6 @@ nuScenes on a GPU (appendix A.5-A.6: Adam at 1e-4, batch 32, 100 pre-training + 
 The short budgets choose their own learning rate (1e-3, the reference's); the sweep behind that choice on
 SUMO-town quick is in ``benchmarks/RESULTS.md`` ("Learning rate of the quick budget").
 """
-
 from __future__ import annotations
 
 from typing import Any
@@ -37,14 +37,25 @@ BUDGETS: dict[str, dict[str, Any]] = {
         "eval_samples": 1000,
         "lr": 1e-3,
     },
-    "standard": {
-        # the committed tables': half a cosine over 8 + 22 epochs, chosen to fit the sweep in ~3 h with its
-        # last epochs at a small rate (benchmarks/RESULTS.md, "The standard budget, second choice: a
-        # cosine over 30 epochs"); 3 seeds by default. On the rebuilt lane graph PGP still gains at 30
+    "short": {
+        # half a cosine over 8 + 22 epochs, the first 3-seed tables' (docs/leaderboard-short/): chosen to fit
+        # that sweep in ~3 h with its last epochs at a small rate (benchmarks/RESULTS.md, "The standard
+        # budget, second choice: a cosine over 30 epochs"). On the rebuilt lane graph PGP still gains at 30
         # epochs: 16 + 44 lowered one seed's minADE_10 by 4.7 % ("Does 30 epochs converge?"). The step
-        # decay of the first tables (10 + 30, ×0.5 every 10) left 18 of 33 seeds unsettled, 4 h 36 min.
+        # decay of the tables before (10 + 30, ×0.5 every 10) left 18 of 33 seeds unsettled, 4 h 36 min.
         "pretrain_epochs": 8,
         "finetune_epochs": 22,
+        "train_samples": 200,
+        "eval_samples": 1000,
+        "lr": 1e-3,
+        "lr_schedule": "cosine",
+        "lr_min_ratio": 0.01,
+    },
+    "standard": {
+        # the committed tables' (docs/leaderboard/): the same half cosine stretched over 16 + 44 epochs, after
+        # which PGP's curves flatten (benchmarks/RESULTS.md, "A sweep at 16 + 44 epochs"); 3 seeds by default
+        "pretrain_epochs": 16,
+        "finetune_epochs": 44,
         "train_samples": 200,
         "eval_samples": 1000,
         "lr": 1e-3,
@@ -70,11 +81,12 @@ BUDGETS: dict[str, dict[str, Any]] = {
 }
 
 
-#: the budget of ``predzoo run`` and ``predzoo train`` without ``--budget``: the first converged one
-RUN_DEFAULT = "standard"
+#: the budget of ``predzoo run`` and ``predzoo train`` without ``--budget``: the leaderboard's schedule at half
+#: its epochs, so that the main job takes minutes, not a quarter of an hour
+RUN_DEFAULT = "short"
 
 #: seeds per combination that ``predzoo leaderboard`` trains by default under a budget (else 1)
-DEFAULT_SEEDS: dict[str, int] = {"standard": 3}
+DEFAULT_SEEDS: dict[str, int] = {"short": 3, "standard": 3}
 
 
 def default_seeds(name: str) -> int:
