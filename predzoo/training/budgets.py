@@ -14,6 +14,7 @@ nuScenes on a GPU (appendix A.5-A.6: Adam at 1e-4, batch 32, 100 pre-training + 
 The short budgets choose their own learning rate (1e-3, the reference's); the sweep behind that choice on
 SUMO-town quick is in ``benchmarks/RESULTS.md`` ("Learning rate of the quick budget").
 """
+
 from __future__ import annotations
 
 from typing import Any
