@@ -9,7 +9,7 @@ architecture. For every finished run this reads the per-epoch validation metric 
 - the *gain in the last fifth*: how much the best value improved over the last fifth of the epochs
   (at least one), relative to the final best, ``(best before the last fifth − best overall) / best
   overall``. Below 1 % the curve has flattened (the ``standard`` budget was chosen from such
-  curves; 22 of its first 31 seeds are below it). A run of a single epoch has no gain to measure (NaN).
+  curves; its report lists every run's gain). A run of a single epoch has no gain to measure (NaN).
 
 The sweep's wall time is the union of the runs' worker intervals (every attempt's, as ``status.json``
 keeps them), so time between sittings of a resumed sweep does not count and parallel runs are not

@@ -21,6 +21,15 @@ from typing import Any
 
 from predzoo.errors import PluginError
 
+#: what ``short`` and ``standard`` share: the same schedule, so they differ only in its length
+_COSINE: dict[str, Any] = {
+    "train_samples": 200,
+    "eval_samples": 1000,
+    "lr": 1e-3,
+    "lr_schedule": "cosine",
+    "lr_min_ratio": 0.01,
+}
+
 BUDGETS: dict[str, dict[str, Any]] = {
     "tiny": {
         "pretrain_epochs": 1,
@@ -38,31 +47,15 @@ BUDGETS: dict[str, dict[str, Any]] = {
         "eval_samples": 1000,
         "lr": 1e-3,
     },
-    "short": {
-        # half a cosine over 8 + 22 epochs, the first 3-seed tables' (docs/leaderboard-short/): chosen to fit
-        # that sweep in ~3 h with its last epochs at a small rate (benchmarks/RESULTS.md, "The standard
-        # budget, second choice: a cosine over 30 epochs"). On the rebuilt lane graph PGP still gains at 30
-        # epochs: 16 + 44 lowered one seed's minADE_10 by 4.7 % ("Does 30 epochs converge?"). The step
-        # decay of the tables before (10 + 30, ×0.5 every 10) left 18 of 33 seeds unsettled, 4 h 36 min.
-        "pretrain_epochs": 8,
-        "finetune_epochs": 22,
-        "train_samples": 200,
-        "eval_samples": 1000,
-        "lr": 1e-3,
-        "lr_schedule": "cosine",
-        "lr_min_ratio": 0.01,
-    },
-    "standard": {
-        # the committed tables' (docs/leaderboard/): the same half cosine stretched over 16 + 44 epochs, after
-        # which PGP's curves flatten (benchmarks/RESULTS.md, "A sweep at 16 + 44 epochs"); 3 seeds by default
-        "pretrain_epochs": 16,
-        "finetune_epochs": 44,
-        "train_samples": 200,
-        "eval_samples": 1000,
-        "lr": 1e-3,
-        "lr_schedule": "cosine",
-        "lr_min_ratio": 0.01,
-    },
+    # half a cosine over 8 + 22 epochs, the first 3-seed tables' (docs/leaderboard-short/): chosen to fit
+    # that sweep in ~3 h with its last epochs at a small rate (benchmarks/RESULTS.md, "The standard
+    # budget, second choice: a cosine over 30 epochs"). On the rebuilt lane graph PGP still gains at 30
+    # epochs: 16 + 44 lowered one seed's minADE_10 by 4.7 % ("Does 30 epochs converge?"). The step
+    # decay of the tables before (10 + 30, ×0.5 every 10) left 18 of 33 seeds unsettled, 4 h 36 min.
+    "short": {"pretrain_epochs": 8, "finetune_epochs": 22, **_COSINE},
+    # the committed tables' (docs/leaderboard/): the same half cosine stretched over 16 + 44 epochs, after
+    # which PGP's curves flatten (benchmarks/RESULTS.md, "A sweep at 16 + 44 epochs"); 3 seeds by default
+    "standard": {"pretrain_epochs": 16, "finetune_epochs": 44, **_COSINE},
     "full": {
         "pretrain_epochs": 10,
         "finetune_epochs": 20,
