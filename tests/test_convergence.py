@@ -101,6 +101,21 @@ def test_a_killed_attempt_is_closed_at_its_last_training_write(tmp_path):
     assert killed_attempt(run, {**status, "state": "interrupted"}) is None
 
 
+def test_a_killed_attempt_is_closed_at_its_last_logged_epoch_not_at_a_copy_s_times(tmp_path):
+    """A run folder copied or checked out (a sweep over several sittings) has fresh modification times;
+    the span ends at the ``finished_at`` of the attempt's last epoch, which the trainer logs."""
+    from predzoo.leaderboard.worker import killed_attempt
+
+    run = tmp_path / "r"
+    run.mkdir()
+    epochs = [{"epoch": 0, "finished_at": 90.0}, {"epoch": 1, "finished_at": 160.0}, {"epoch": 2}]
+    (run / "log.jsonl").write_text("\n".join(map(json.dumps, epochs)) + "\n{torn li")
+    (run / "last.pt").write_text("")  # written now, long after the attempt died
+    status = {"state": "running", "started": 100.0}
+    assert killed_attempt(run, status) == [100.0, 160.0]  # epoch 0 belongs to an earlier attempt
+    assert killed_attempt(run, {**status, "started": 170.0}) is None  # killed within its first epoch
+
+
 def test_relative_spread_of_the_seeds_best_values():
     assert relative_spread([1.2, 1.3, 1.25]) == pytest.approx(0.1 / 1.25)
     assert relative_spread([1.2]) is None and relative_spread([]) is None

@@ -475,6 +475,26 @@ def test_shards_merge_to_the_unsharded_tables(full, tmp_path, data, registry, ca
         merge([parts[0], tmp_path / "other"])
 
 
+def test_a_merge_takes_worker_time_from_each_run_s_status(full, tmp_path):
+    """A run folder's ``status.json`` is the run's own account (a repaired or resumed attempt rewrites
+    it); the merged records and the report's worker time follow it, not a stale ``runs.json``."""
+    import shutil
+
+    _, records, out, _ = full
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    done = next(r for r in records if r.state == "done")
+    status_path = copy / "runs" / done.folder / "status.json"
+    status = json.loads(status_path.read_text())
+    status.update(wall_s=1234.5, attempts=3)
+    status_path.write_text(json.dumps(status))
+    _, merged, _ = merge([copy])
+    mine = next(r for r in merged if r.key == done.key)
+    assert (mine.wall_s, mine.attempts) == (1234.5, 3)
+    others = {r.key: r.wall_s for r in merged if r.key != done.key}
+    assert others == {r.key: r.wall_s for r in records if r.key != done.key}
+
+
 def test_a_killed_leaderboard_resumes_and_trains_only_what_had_not_finished(
     env, caches, fixture_root, registry, tmp_path
 ):

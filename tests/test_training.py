@@ -126,6 +126,19 @@ def test_two_process_training_writes_a_loadable_rank0_checkpoint(caches, tmp_pat
     assert len(lines) == 2, "only rank 0 may write the log"
 
 
+def test_the_log_dates_each_epoch_by_the_wall_clock(uninterrupted):
+    """``finished_at`` closes a killed leaderboard attempt's span (``killed_attempt``) where file times
+    cannot, in a run folder copied or checked out from git."""
+    import json
+    import time
+
+    result, out = uninterrupted
+    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    ends = [record["finished_at"] for record in log]
+    assert len(ends) == len(result.history) == 3
+    assert ends == sorted(ends) and time.time() - 3600 < ends[0] <= ends[-1] <= time.time()
+
+
 def test_run_reports_a_bad_dataroot_in_one_line(tmp_path, capsys):
     assert main(["run", "--dataroot", str(tmp_path / "nowhere"), "--out", str(tmp_path / "runs")]) == 1
     assert "does not exist" in capsys.readouterr().err

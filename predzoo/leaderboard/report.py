@@ -54,7 +54,7 @@ from predzoo.leaderboard.runner import (
     write_runs_json,
 )
 from predzoo.leaderboard.stats import HOLDS, INCONCLUSIVE, MIN_SEEDS, PerTarget, t_interval, verdict
-from predzoo.leaderboard.worker import write_json
+from predzoo.leaderboard.worker import STATUS, read_json, write_json
 from predzoo.training.config import RunConfig
 from predzoo.training.trainer import SELECT_METRIC
 
@@ -638,8 +638,12 @@ def merge(dirs: Sequence[Path]) -> tuple[Plan, list[RunRecord], list[str]]:
 
 def _found_in(folder: Path, records: Sequence[RunRecord]) -> None:
     """Point each record's ``run_dir`` at its folder under ``folder`` where it is there, so a shard
-    output copied off the cluster still gives the merge its ``per_target.npz``."""
+    output copied off the cluster still gives the merge its ``per_target.npz``; its worker time and
+    attempts then come from the run's own ``status.json``, as the wall time's spans do."""
     for r in records:
         here = Path(folder) / "runs" / r.folder
         if here.is_dir():
             r.run_dir = str(here.resolve())
+            status = read_json(here / STATUS)
+            if status is not None and isinstance(status.get("wall_s"), int | float):
+                r.wall_s, r.attempts = float(status["wall_s"]), int(status.get("attempts", r.attempts))

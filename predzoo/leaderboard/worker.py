@@ -73,23 +73,45 @@ def write_json(path: Path, data: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
-#: files a training attempt rewrites as it goes (each epoch), which date its last sign of life: the
-#: trainer's ``HISTORY``, ``LAST`` and ``BEST`` (named here, not imported: this module loads before torch)
+#: files a training attempt rewrites as it goes (each epoch): their modification times date its last sign
+#: of life where its log has no ``finished_at`` (logs written before it had one). The trainer's
+#: ``HISTORY``, ``LAST`` and ``BEST``, named here, not imported: this module loads before torch.
 TRAINING_OUTPUTS = ("log.jsonl", "last.pt", "best.pt")
 
 
 def killed_attempt(run_dir: Path, status: dict[str, Any]) -> list[float] | None:
     """``[start, end]`` of an attempt that was killed without a word (state still ``running``: SIGKILL,
-    a lost machine), closed at the last time training wrote its log or checkpoints; ``None`` otherwise.
+    a lost machine), closed at its last sign of life; ``None`` otherwise.
 
+    That is the ``finished_at`` of its last epoch when the log dates its epochs, since a run folder copied
+    to another machine or kept in git (a sweep over several sittings) gets new modification times; an
+    attempt killed within its first epoch then leaves no span. A log without dates (written before they
+    were kept) falls back to the last time training wrote its log or checkpoints.
     Only called under the run's lock, so a ``running`` state is never a live process's.
     """
     start = status.get("started")
     if status.get("state") != "running" or not isinstance(start, int | float):
         return None
-    written = [p.stat().st_mtime for p in map(run_dir.joinpath, TRAINING_OUTPUTS) if p.is_file()]
-    end = max(written, default=start)
+    logged = _epoch_end_times(run_dir / TRAINING_OUTPUTS[0])
+    if logged:  # an attempt killed before its first epoch ended leaves no span
+        end = max((t for t in logged if t >= start), default=start)
+    else:
+        written = [p.stat().st_mtime for p in map(run_dir.joinpath, TRAINING_OUTPUTS) if p.is_file()]
+        end = max(written, default=start)
     return [float(start), end] if end > start else None
+
+
+def _epoch_end_times(log: Path) -> list[float]:
+    """The ``finished_at`` of every epoch record in a training log (unreadable lines are skipped)."""
+    if not log.is_file():
+        return []
+    times = []
+    for line in log.read_text().splitlines():
+        with suppress(ValueError):
+            record = json.loads(line)
+            if isinstance(record, dict) and isinstance(record.get("finished_at"), int | float):
+                times.append(float(record["finished_at"]))
+    return times
 
 
 def update_status(run_dir: Path, **fields: Any) -> dict[str, Any]:

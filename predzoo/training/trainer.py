@@ -239,6 +239,7 @@ def train(
             if improved:
                 save_atomic(ckpt, out / BEST)
             save_atomic(ckpt, last)  # last, so that a kill between the two never loses the best
+            timing["finished_at"] = time.time()  # wall clock: dates a killed run's last epoch in its log
             with open(out / HISTORY, "a") as log:
                 log.write(json.dumps({**record, **timing}) + "\n")
             plot_learning_curves(
