@@ -239,9 +239,9 @@ def train(
             if improved:
                 save_atomic(ckpt, out / BEST)
             save_atomic(ckpt, last)  # last, so that a kill between the two never loses the best
-            timing["finished_at"] = time.time()  # wall clock: dates a killed run's last epoch in its log
+            # finished_at (the wall clock) dates a killed run's last epoch; the events need no such field
             with open(out / HISTORY, "a") as log:
-                log.write(json.dumps({**record, **timing}) + "\n")
+                log.write(json.dumps({**record, **timing, "finished_at": time.time()}) + "\n")
             plot_learning_curves(
                 history, out / CURVES, title=f"{run.encoder} + {run.decoder}, seed {run.seed}"
             )
