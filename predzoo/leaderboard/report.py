@@ -646,4 +646,4 @@ def _found_in(folder: Path, records: Sequence[RunRecord]) -> None:
             r.run_dir = str(here.resolve())
             status = read_json(here / STATUS)
             if status is not None and isinstance(status.get("wall_s"), int | float):
-                r.wall_s, r.attempts = float(status["wall_s"]), int(status.get("attempts", r.attempts))
+                r.take_account(status)

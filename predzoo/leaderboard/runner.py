@@ -77,6 +77,10 @@ class RunRecord:
         d.pop("started")
         return d
 
+    def take_account(self, status: dict[str, Any]) -> None:
+        """Worker time and attempts from the run's ``status.json``, the run's own account of them."""
+        self.wall_s, self.attempts = status.get("wall_s"), int(status.get("attempts", 0))
+
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> RunRecord:
         known = {f.name for f in dataclasses.fields(cls)}
@@ -113,7 +117,7 @@ def _load_done(rec: RunRecord, run_dir: Path, data: dict[str, Any]) -> None:
     rec.state, rec.error = DONE, None
     rec.metrics, rec.constant_velocity = data["metrics"], data.get("constant_velocity")
     rec.best_epoch = data.get("best_epoch")
-    rec.wall_s, rec.attempts = status.get("wall_s"), int(status.get("attempts", 0))
+    rec.take_account(status)
 
 
 def write_runs_json(
@@ -326,7 +330,7 @@ class Runner:
                     f"worker {how}; last lines of {run_dir / 'worker.log'}: {_tail(run_dir / 'worker.log')}"
                 )
                 update_status(run_dir, state=FAILED, error=rec.error)
-            rec.wall_s, rec.attempts = status.get("wall_s"), int(status.get("attempts", 0))
+            rec.take_account(status)
         self._changed(rec)
 
     def run(self) -> list[RunRecord]:
