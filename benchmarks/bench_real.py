@@ -131,8 +131,10 @@ def measure(
     seed: int = 0,
     checkpoint: str | Path | None = None,
 ) -> dict[str, float]:
-    """Median milliseconds per component of one training step (``stage`` = ``pretrain``/``finetune``)
-    or of inference (``stage`` = ``inference``; adds ``per_sample``).
+    """Median milliseconds per component of one training step (``stage`` = ``pretrain``/``finetune``),
+    of inference (``stage`` = ``inference``; adds ``per_sample``), or of the encoder's forward and
+    backward alone (``stage`` = ``encoder``, on the mean square of its outputs; no Adam step): the floor
+    under every step, whatever the decoder.
 
     Without ``checkpoint`` the model is fresh, whose policy spreads its roll-outs over ~650 distinct
     traversals per target at S = 1000 (the issue's worst case); a trained gat2 + pgp checkpoint's policy
@@ -188,6 +190,16 @@ def _measure(
             with timers.section("forward"):
                 model.predict(batch, generator=gen)
                 _sync(dev)
+        elif stage == "encoder":  # the encoder alone: the part of every step that no decoder choice changes
+            model.train()
+            with timers.section("forward"):
+                out = model.encoder(batch)
+                loss = out.nodes.square().mean() + out.motion.square().mean()
+                _sync(dev)
+            with timers.section("backward"):
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                _sync(dev)
         else:
             model.train().set_stage(stage)
             with timers.section("forward"):
@@ -240,11 +252,33 @@ def _route_attention(side: str) -> Iterator[None]:
         AttentionPool.along_paths = fast  # type: ignore[method-assign]
 
 
+@contextlib.contextmanager
+def _gru_scan(side: str) -> Iterator[None]:
+    """Run the encoder's GRUs by the eager scan while ``side`` is ``reference`` (else the compiled one,
+    where it builds): ``PREDZOO_GRU_SCAN``, read at every call."""
+    from predzoo.model.gru_kernel import ENV
+
+    before = os.environ.get(ENV)
+    os.environ[ENV] = "eager" if side == "reference" else "auto"
+    try:
+        yield
+    finally:
+        if before is None:
+            del os.environ[ENV]
+        else:
+            os.environ[ENV] = before
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--cache", default=os.environ.get("PREDZOO_BENCH_CACHE"), required=False)
     parser.add_argument("--samples", type=int, nargs="+", default=[200, 1000])
-    parser.add_argument("--stages", nargs="+", default=["finetune", "pretrain", "inference"])
+    parser.add_argument(
+        "--stages",
+        nargs="+",
+        choices=["finetune", "pretrain", "inference", "encoder"],
+        default=["finetune", "pretrain", "inference", "encoder"],
+    )
     parser.add_argument("--rounds", type=int, default=7)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--device", default="cpu")
@@ -259,15 +293,23 @@ def main(argv: list[str] | None = None) -> None:
         help="also time each case with the straightforward route attention "
         "(predzoo.testing.reference_along_paths), interleaved round by round in this process",
     )
+    parser.add_argument(
+        "--compare-gru",
+        action="store_true",
+        help="also time each case with the eager GRU scan against the compiled one "
+        "(predzoo.model.gru_kernel), interleaved round by round in this process",
+    )
     args = parser.parse_args(argv)
+    if args.compare_reference and args.compare_gru:
+        parser.error("--compare-reference and --compare-gru: one comparison at a time")
     if not args.cache:
         parser.error("--cache (or PREDZOO_BENCH_CACHE) is required")
     torch.set_num_threads(args.threads)
     batch = load_batch(args.cache)
     results = {}
     for stage in args.stages:
-        for s in args.samples if stage != "pretrain" else args.samples[:1]:
-            if not args.compare_reference:
+        for s in args.samples if stage not in ("pretrain", "encoder") else args.samples[:1]:
+            if not (args.compare_reference or args.compare_gru):
                 results[f"{stage} S={s}"] = measure(
                     batch,
                     samples=s,
@@ -280,7 +322,7 @@ def main(argv: list[str] | None = None) -> None:
             runs: dict[str, list[dict[str, float]]] = {"fast": [], "reference": []}
             for r in range(args.rounds):  # interleaved, so both sides see the same machine load
                 for side in ("fast", "reference") if r % 2 == 0 else ("reference", "fast"):
-                    with _route_attention(side):
+                    with (_gru_scan if args.compare_gru else _route_attention)(side):
                         runs[side].append(
                             measure(
                                 batch,
@@ -319,7 +361,10 @@ def _case(stage: str, samples: int) -> Any:
     return pytest.param(stage, samples, id=f"{stage}-S{samples}")
 
 
-CASES = [_case(st, s) for st in ("finetune", "inference") for s in (200, 1000)] + [_case("pretrain", 200)]
+CASES = [_case(st, s) for st in ("finetune", "inference") for s in (200, 1000)] + [
+    _case("pretrain", 200),
+    _case("encoder", 200),
+]
 
 
 def _parametrize() -> Any:

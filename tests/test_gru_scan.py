@@ -1,25 +1,41 @@
-"""The packed GRU scan (``predzoo.model.gru``, issue 10) against ``nn.GRU``.
+"""The packed GRU scan (``predzoo.model.gru``, issue 10), eager and compiled, against ``nn.GRU``.
 
 ``SequenceEncoder.padded`` runs ``nn.GRU`` over each sequence's valid steps moved to the front (what the
 encoder did before the scan, and what it still does on CUDA); ``SequenceEncoder.packed`` steps only the
 running rows and back-propagates by hand. Both must give the same encodings (1e-5) and the same gradients
 for every parameter and the input (1e-4), with and without autograd, on random masks, on the fixture
 dataroot's batches, and on the edge cases: all steps valid, a single step, no valid step at all, and a
-batch where every sequence has the same length.
+batch where every sequence has the same length. Every such test runs twice: with the eager scan and with
+the compiled one (``predzoo.model.gru_kernel``; skipped only where no C++ compiler is installed).
 """
 
 from __future__ import annotations
 
+import shutil
+import warnings
+
+import numpy as np
 import pytest
 import torch
 
 from predzoo.data.batch import collate
+from predzoo.model import gru_kernel
 from predzoo.model.encoder import SequenceEncoder
-from predzoo.model.gru import gru_last_state
+from predzoo.model.gru import _GRUScan, gru_last_state
 from predzoo.testing import random_batch_samples
 
 TOL_OUT = {"atol": 1e-5, "rtol": 1e-5}
 TOL_GRAD = {"atol": 1e-4, "rtol": 1e-4}
+HAS_COMPILER = shutil.which("c++") is not None or shutil.which("g++") is not None
+
+
+@pytest.fixture(autouse=True, params=["eager", "compiled"])
+def scan(request, monkeypatch):
+    """Each test once per scan; where a compiler is installed the compiled scan must build."""
+    if request.param == "compiled" and not HAS_COMPILER:
+        pytest.skip("no C++ compiler: the compiled scan cannot be built here")
+    monkeypatch.setenv(gru_kernel.ENV, request.param)
+    return request.param
 
 
 def _run(enc: SequenceEncoder, path: str, x: torch.Tensor, mask: torch.Tensor, weight: torch.Tensor):
@@ -85,8 +101,6 @@ def test_float64_gradcheck_of_the_scan_with_unequal_lengths():
     def scan(x, *w):
         for p, value in zip(weights, w, strict=True):
             p.data = value
-        from predzoo.model.gru import _GRUScan
-
         return _GRUScan.apply(x, sizes, *w)
 
     inputs = (x, *(w.detach().clone().requires_grad_() for w in weights))
@@ -138,3 +152,109 @@ def test_the_scan_runs_on_another_device_than_the_cpu():
     assert out.shape == (4, 4) and out.device.type == "meta"
     with torch.no_grad():
         assert gru_last_state(x, [4, 3, 2], gru).device.type == "meta"
+
+
+def test_the_compiled_scan_agrees_with_the_eager_one_at_lane_node_size(scan):
+    """Lane-node sized: 600 sequences of 1 to 17 steps, input 16, hidden 32, outputs and every gradient."""
+    if scan == "eager":
+        pytest.skip("compares the two scans")
+    g = torch.Generator().manual_seed(5)
+    torch.manual_seed(5)
+    gru = torch.nn.GRU(16, 32)
+    lengths = torch.randint(1, 18, (600,), generator=g).sort(descending=True).values
+    sizes = [int((lengths > t).sum()) for t in range(int(lengths[0]))]
+    x = torch.randn(sum(sizes), 16, generator=g)
+    weight = torch.randn(600, 32, generator=g)
+    found = []
+    for kind in ("eager", "compiled"):
+        gru.zero_grad(set_to_none=True)
+        xi = x.clone().requires_grad_()
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setenv(gru_kernel.ENV, kind)
+            out = gru_last_state(xi, sizes, gru)
+            (out * weight).sum().backward()
+            with torch.no_grad():
+                inferred = gru_last_state(x, sizes, gru)
+        found.append([out.detach(), inferred, xi.grad, *(p.grad for p in gru.parameters())])
+    (eager_out, eager_inferred, *eager_grads), (out, inferred, *grads) = found
+    torch.testing.assert_close(out, eager_out, **TOL_OUT)
+    torch.testing.assert_close(inferred, eager_inferred, **TOL_OUT)
+    for a, b in zip(grads, eager_grads, strict=True):
+        torch.testing.assert_close(a, b, **TOL_GRAD)
+
+
+def test_loading_the_compiled_scan_leaves_denormals_alone(scan):
+    """GCC < 13 links a shared library built with -ffast-math so that loading it turns on flush-to-zero
+    for the whole process: torch's and numpy's arithmetic must keep their denormals."""
+    if scan == "eager":
+        pytest.skip("about the compiled scan")
+    assert gru_kernel.compiled_scan() is not None
+    tiny = 1e-39  # below float32's smallest normal, 1.2e-38
+    assert np.float32(tiny) * np.float32(1.0) != 0.0
+    assert (torch.tensor([tiny]) * 1.0).item() != 0.0
+    _, cflags, ldflags = gru_kernel.build_flags()
+    assert "-ffast-math" not in cflags + ldflags
+
+
+def test_a_failed_build_falls_back_to_the_eager_scan_with_one_warning(monkeypatch, scan):
+    if scan == "eager":
+        pytest.skip("about the compiled scan")
+    monkeypatch.setenv(gru_kernel.ENV, "auto")
+    monkeypatch.setattr(gru_kernel, "_built", lambda: (None, "CalledProcessError: no compiler"))
+    gru_kernel._warn_once.cache_clear()
+    torch.manual_seed(0)
+    gru = torch.nn.GRU(3, 4)
+    x = torch.randn(9, 3)
+    with pytest.warns(RuntimeWarning, match="eager scan runs instead"):
+        out = gru_last_state(x, [4, 3, 2], gru)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # once per process, not once per call
+        again = gru_last_state(x, [4, 3, 2], gru)
+    expected = _GRUScan.apply(
+        x, [4, 3, 2], gru.weight_ih_l0, gru.bias_ih_l0, gru.weight_hh_l0, gru.bias_hh_l0
+    )
+    assert torch.equal(out, expected) and torch.equal(again, expected)
+    monkeypatch.setenv(gru_kernel.ENV, "compiled")  # asked for by name: an error, not a fallback
+    with pytest.raises(RuntimeError, match="could not be built: CalledProcessError: no compiler"):
+        gru_last_state(x, [4, 3, 2], gru)
+    gru_kernel._warn_once.cache_clear()
+
+
+def test_an_unknown_scan_choice_is_refused_by_name(monkeypatch, scan):
+    if scan == "compiled":
+        pytest.skip("once is enough")
+    monkeypatch.setenv(gru_kernel.ENV, "fast")
+    with pytest.raises(ValueError, match=r"PREDZOO_GRU_SCAN='fast': expected one of auto, compiled, eager"):
+        gru_last_state(torch.randn(3, 3), [2, 1], torch.nn.GRU(3, 4))
+
+
+def test_the_build_is_named_for_its_torch_instruction_set_and_source(scan, monkeypatch, tmp_path):
+    """A shared extension cache must never hand one machine another's build, or a stale one."""
+    if scan == "compiled":
+        pytest.skip("once is enough")
+    name, cflags, _ = gru_kernel.build_flags()
+    assert name.startswith("predzoo_gru_scan_") and torch.__version__.split("+")[0].replace(".", "_") in name
+    assert ("-mavx2" in cflags) == name.startswith("predzoo_gru_scan_avx2_")
+    edited = tmp_path / "gru_scan.cpp"
+    edited.write_bytes(gru_kernel.SOURCE.read_bytes() + b"// edited\n")
+    monkeypatch.setattr(gru_kernel, "SOURCE", edited)
+    assert gru_kernel.build_flags()[0] != name
+
+
+def test_the_training_and_inference_passes_of_the_compiled_scan_give_the_same_bits(scan):
+    """Predictions without autograd must be the bits of the autograd pass (test_model_decoders)."""
+    if scan == "eager":
+        pytest.skip("about the compiled scan")
+    from predzoo.model.gru import _last_rows
+
+    kernel = gru_kernel.compiled_scan()
+    g = torch.Generator().manual_seed(2)
+    gru = torch.nn.GRU(16, 32)
+    weights = [p.detach() for p in (gru.weight_ih_l0, gru.bias_ih_l0, gru.weight_hh_l0, gru.bias_hh_l0)]
+    lengths = torch.randint(1, 18, (700,), generator=g).sort(descending=True).values
+    sizes = [int((lengths > t).sum()) for t in range(int(lengths[0]))]
+    x = torch.randn(sum(sizes), 16, generator=g)
+    states = kernel.scan_forward(x, sizes, *weights, True)[0]
+    assert torch.equal(
+        states.index_select(0, _last_rows(sizes, x.device)), kernel.scan_forward(x, sizes, *weights, False)[0]
+    )

@@ -1,0 +1,199 @@
+// The packed GRU scan of predzoo/model/gru.py, compiled: one fused loop per time step for the gate
+// arithmetic (forward and backward), split over rows by at::parallel_for; the matrix products stay
+// ATen's. Built on first use by predzoo/model/gru_kernel.py (torch.utils.cpp_extension).
+//
+// Layout and arithmetic are the eager scan's (see gru.py): x is packed time-major, step t holds the
+// first bs[t] sequences; PyTorch's gate order r, z, n; tanh taken as 2 sigmoid(2x) - 1; the backward
+// walks the steps back, accumulating the weight gradients step by step. Only float32, contiguous.
+#include <torch/extension.h>
+
+#include <ATen/Parallel.h>
+
+#include <math.h>
+
+#include <cmath>
+#include <cstdint>
+#include <vector>
+
+// glibc's vector expf (libmvec), declared so that GCC vectorises the loops below without -ffast-math:
+// -ffast-math would let it reorder the arithmetic differently in the training and inference loops
+// (their outputs must be the same bits), and GCC < 13 links crtfastmath.o (flush-to-zero for the
+// whole process) into a shared library built with it.
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__GLIBC__)
+extern "C" __attribute__((__simd__("notinbranch"))) float expf(float) noexcept;
+#endif
+
+namespace {
+
+constexpr int64_t kGrain = 512;  // rows per parallel chunk: 2,852 lane nodes split across two threads
+
+// The argument is kept to [-80, 80], where expf neither overflows nor underflows: libmvec sends any lane
+// that would to a slow scalar path, which cost more than the whole loop on real lane-node inputs. The
+// result moves by less than 2e-35.
+inline float sigmoid(float v) {
+  v = v < -80.0f ? -80.0f : v;  // comparisons, not std::fmin/fmax, so that GCC vectorises them
+  v = v > 80.0f ? 80.0f : v;
+  return 1.0f / (1.0f + expf(-v));
+}
+
+// One unit of one step: gates r, z, the candidate n, and h - n. Shared by the training and inference
+// loops so that both compute the same bits.
+struct Gates {
+  float r, z, n, diff;
+};
+// x_* = W_i* x + b_i* and h_* = W_h* h + b_h* of the unit; prev its state before the step.
+inline Gates gates(float x_r, float x_z, float x_n, float h_r, float h_z, float h_n, float prev) {
+  const float r = sigmoid(x_r + h_r), z = sigmoid(x_z + h_z);
+  const float n = 2.0f * sigmoid(2.0f * (x_n + r * h_n)) - 1.0f;
+  return {r, z, n, prev - n};  // h' = n + z (h - n)
+}
+
+// One step's gates for rows [0, m): the new state h, and what the backward needs (gates r and z, the
+// derivatives of the nonlinearities scaled by what they multiply).
+void forward_rows(int64_t m, int64_t H, const float *__restrict gi, const float *__restrict gh,
+                  const float *__restrict prev, float *__restrict h, float *__restrict rz,
+                  float *__restrict d_gate, float *__restrict d_tanh) {
+  for (int64_t i = 0; i < m; i++) {
+    const float *a = gi + i * 3 * H, *b = gh + i * 3 * H, *p = prev + i * H;
+    float *out = h + i * H, *g = rz + i * 2 * H, *dg = d_gate + i * 2 * H, *dt = d_tanh + i * H;
+    for (int64_t j = 0; j < H; j++) {
+      const float h_n = b[2 * H + j];
+      const Gates s = gates(a[j], a[H + j], a[2 * H + j], b[j], b[H + j], h_n, p[j]);
+      out[j] = s.n + s.z * s.diff;
+      g[j] = s.r;
+      g[H + j] = s.z;
+      dt[j] = 1.0f - s.n * s.n;
+      dg[j] = s.r * (1.0f - s.r) * h_n;  // r scales W_hn h + b_hn
+      dg[H + j] = s.z * (1.0f - s.z) * s.diff;
+    }
+  }
+}
+
+// The same without keeping anything (inference): h is updated in place.
+void infer_rows(int64_t m, int64_t H, const float *__restrict gi, const float *__restrict gh,
+                float *__restrict h) {
+  for (int64_t i = 0; i < m; i++) {
+    const float *a = gi + i * 3 * H, *b = gh + i * 3 * H;
+    float *p = h + i * H;
+    for (int64_t j = 0; j < H; j++) {
+      const Gates s = gates(a[j], a[H + j], a[2 * H + j], b[j], b[H + j], b[2 * H + j], p[j]);
+      p[j] = s.n + s.z * s.diff;
+    }
+  }
+}
+
+// One step back for rows [0, m): gradients of the input and hidden pre-activations, and z * dh (the
+// part of dh that flows straight to the previous state).
+void backward_rows(int64_t m, int64_t H, const float *__restrict dh, const float *__restrict rz,
+                   const float *__restrict d_gate, const float *__restrict d_tanh, float *__restrict d_gi,
+                   float *__restrict d_gh, float *__restrict gz) {
+  for (int64_t i = 0; i < m; i++) {
+    const float *g = dh + i * H, *s = rz + i * 2 * H, *dg = d_gate + i * 2 * H, *dt = d_tanh + i * H;
+    float *di = d_gi + i * 3 * H, *dq = d_gh + i * 3 * H, *o = gz + i * H;
+    for (int64_t j = 0; j < H; j++) {
+      const float gj = g[j], through = gj * s[H + j];
+      const float dn = (gj - through) * dt[j];  // h' = (1 - z) n + z h
+      const float dr = dn * dg[j], dz = gj * dg[H + j];
+      o[j] = through;
+      di[j] = dr;
+      di[H + j] = dz;
+      di[2 * H + j] = dn;
+      dq[j] = dr;
+      dq[H + j] = dz;
+      dq[2 * H + j] = dn * s[j];
+    }
+  }
+}
+
+}  // namespace
+
+// Returns the state after every packed row's step, and (train) the gates and derivatives the backward
+// needs; empty tensors for those otherwise.
+std::vector<at::Tensor> scan_forward(const at::Tensor &x_, const std::vector<int64_t> &bs, const at::Tensor &w_ih,
+                                     const at::Tensor &b_ih, const at::Tensor &w_hh, const at::Tensor &b_hh,
+                                     bool train) {
+  const at::Tensor x = x_.contiguous();
+  const int64_t H = w_hh.size(1), n = bs.empty() ? 0 : bs[0];
+  const auto opt = x.options();
+  at::Tensor states = at::empty({x.size(0), H}, opt), rz, d_gate, d_tanh;
+  if (train) {
+    rz = at::empty({x.size(0), 2 * H}, opt);
+    d_gate = at::empty({x.size(0), 2 * H}, opt);
+    d_tanh = at::empty({x.size(0), H}, opt);
+  }
+  at::Tensor gi = at::empty({n, 3 * H}, opt), gh = at::empty({n, 3 * H}, opt), zero = at::zeros({n, H}, opt);
+  const at::Tensor w_ih_t = w_ih.t(), w_hh_t = w_hh.t();
+  at::Tensor h = train ? at::Tensor() : zero;  // inference: one state, updated in place
+  int64_t start = 0, previous = -1;
+  for (const int64_t m : bs) {
+    const at::Tensor prev = train ? (previous < 0 ? zero : states.narrow(0, previous, m)) : h;
+    at::Tensor gi_m = gi.narrow(0, 0, m), gh_m = gh.narrow(0, 0, m);
+    at::addmm_out(gi_m, b_ih, x.narrow(0, start, m), w_ih_t);
+    at::addmm_out(gh_m, b_hh, prev.narrow(0, 0, m), w_hh_t);
+    const float *a = gi.data_ptr<float>(), *b = gh.data_ptr<float>(), *p = prev.data_ptr<float>();
+    if (train) {
+      float *out = states.data_ptr<float>() + start * H, *g = rz.data_ptr<float>() + start * 2 * H;
+      float *dg = d_gate.data_ptr<float>() + start * 2 * H, *dt = d_tanh.data_ptr<float>() + start * H;
+      at::parallel_for(0, m, kGrain, [&](int64_t lo, int64_t hi) {
+        forward_rows(hi - lo, H, a + lo * 3 * H, b + lo * 3 * H, p + lo * H, out + lo * H, g + lo * 2 * H,
+                     dg + lo * 2 * H, dt + lo * H);
+      });
+    } else {
+      float *state = h.data_ptr<float>();
+      at::parallel_for(0, m, kGrain, [&](int64_t lo, int64_t hi) {
+        infer_rows(hi - lo, H, a + lo * 3 * H, b + lo * 3 * H, state + lo * H);
+      });
+    }
+    previous = start;
+    start += m;
+  }
+  if (!train) return {h, at::Tensor(), at::Tensor(), at::Tensor()};
+  return {states, rz, d_gate, d_tanh};
+}
+
+// Gradients of x (undefined unless need_x) and of w_ih, b_ih, w_hh, b_hh, given grad_h (bs[0], H),
+// the gradient of each sequence's last state.
+std::vector<at::Tensor> scan_backward(const at::Tensor &grad_h_, const at::Tensor &x, const std::vector<int64_t> &bs,
+                                      const at::Tensor &w_ih, const at::Tensor &w_hh, const at::Tensor &states,
+                                      const at::Tensor &rz, const at::Tensor &d_gate, const at::Tensor &d_tanh,
+                                      bool need_x) {
+  const at::Tensor grad_h = grad_h_.contiguous();
+  const int64_t H = w_hh.size(1), n = bs[0], T = static_cast<int64_t>(bs.size());
+  std::vector<int64_t> starts(T, 0);
+  for (int64_t t = 1; t < T; t++) starts[t] = starts[t - 1] + bs[t - 1];
+  const auto opt = x.options();
+  at::Tensor d_x = need_x ? at::empty_like(x) : at::Tensor();
+  at::Tensor d_w_ih = at::zeros_like(w_ih), d_w_hh = at::zeros_like(w_hh);
+  at::Tensor d_b_ih = at::zeros({3 * H}, opt), d_b_hh = at::zeros({3 * H}, opt);
+  at::Tensor d_gi = at::empty({n, 3 * H}, opt), d_gh = at::empty({n, 3 * H}, opt);
+  at::Tensor dh = at::zeros({n, H}, opt), gz = at::empty({n, H}, opt);
+  for (int64_t t = T - 1; t >= 0; t--) {
+    const int64_t m = bs[t], ending = t + 1 < T ? bs[t + 1] : 0, s = starts[t];
+    if (m > ending)  // sequences whose last step is t start their gradient here
+      dh.narrow(0, ending, m - ending).copy_(grad_h.narrow(0, ending, m - ending));
+    const float *g = dh.data_ptr<float>(), *gates = rz.data_ptr<float>() + s * 2 * H;
+    const float *dg = d_gate.data_ptr<float>() + s * 2 * H, *dt = d_tanh.data_ptr<float>() + s * H;
+    float *di = d_gi.data_ptr<float>(), *dq = d_gh.data_ptr<float>(), *through = gz.data_ptr<float>();
+    at::parallel_for(0, m, kGrain, [&](int64_t lo, int64_t hi) {
+      backward_rows(hi - lo, H, g + lo * H, gates + lo * 2 * H, dg + lo * 2 * H, dt + lo * H, di + lo * 3 * H,
+                    dq + lo * 3 * H, through + lo * H);
+    });
+    const at::Tensor d_gi_m = d_gi.narrow(0, 0, m), d_gh_m = d_gh.narrow(0, 0, m);
+    if (t) d_w_hh.addmm_(d_gh_m.t(), states.narrow(0, starts[t - 1], m));  // the first step starts at zero
+    d_b_hh.add_(d_gh_m.sum(0));
+    d_w_ih.addmm_(d_gi_m.t(), x.narrow(0, s, m));
+    d_b_ih.add_(d_gi_m.sum(0));
+    if (need_x) {
+      at::Tensor d_x_m = d_x.narrow(0, s, m);
+      at::mm_out(d_x_m, d_gi_m, w_ih);
+    }
+    at::Tensor dh_m = dh.narrow(0, 0, m);
+    at::addmm_out(dh_m, gz.narrow(0, 0, m), d_gh_m, w_hh);
+  }
+  return {d_x, d_w_ih, d_b_ih, d_w_hh, d_b_hh};
+}
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("scan_forward", &scan_forward, "packed GRU scan, forward");
+  m.def("scan_backward", &scan_backward, "packed GRU scan, backward");
+}
