@@ -254,12 +254,13 @@ def _route_attention(side: str) -> Iterator[None]:
 
 @contextlib.contextmanager
 def _gru_scan(side: str) -> Iterator[None]:
-    """Run the encoder's GRUs by the eager scan while ``side`` is ``reference`` (else the compiled one,
-    where it builds): ``PREDZOO_GRU_SCAN``, read at every call."""
+    """Run the encoder's GRUs by the eager scan while ``side`` is ``reference``, else by the compiled one
+    (an error where it cannot be built, rather than eager timed against eager): ``PREDZOO_GRU_SCAN``,
+    read at every call."""
     from predzoo.model.gru_kernel import ENV
 
     before = os.environ.get(ENV)
-    os.environ[ENV] = "eager" if side == "reference" else "auto"
+    os.environ[ENV] = "eager" if side == "reference" else "compiled"
     try:
         yield
     finally:

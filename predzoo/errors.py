@@ -22,6 +22,10 @@ class PluginError(PredzooError):
     """An unknown plugin name, a plugin that fails to import, or a broken preset."""
 
 
+class SettingError(PredzooError, ValueError):
+    """An environment variable that predzoo reads holds a value it does not know."""
+
+
 class SubmissionError(PredzooError):
     """A challenge submission that cannot be written: no format for the dataset, a file of another format."""
 

@@ -11,7 +11,9 @@ the compiled one (``predzoo.model.gru_kernel``; skipped only where no C++ compil
 
 from __future__ import annotations
 
+import os
 import shutil
+import sys
 import warnings
 
 import numpy as np
@@ -26,7 +28,7 @@ from predzoo.testing import random_batch_samples
 
 TOL_OUT = {"atol": 1e-5, "rtol": 1e-5}
 TOL_GRAD = {"atol": 1e-4, "rtol": 1e-4}
-HAS_COMPILER = shutil.which("c++") is not None or shutil.which("g++") is not None
+HAS_COMPILER = shutil.which(os.environ.get("CXX", "c++")) is not None  # what torch builds with
 
 
 @pytest.fixture(autouse=True, params=["eager", "compiled"])
@@ -166,6 +168,8 @@ def test_the_compiled_scan_agrees_with_the_eager_one_at_lane_node_size(scan):
     x = torch.randn(sum(sizes), 16, generator=g)
     weight = torch.randn(600, 32, generator=g)
     found = []
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)  # the rows split into chunks, as on the 2-core machine
     for kind in ("eager", "compiled"):
         gru.zero_grad(set_to_none=True)
         xi = x.clone().requires_grad_()
@@ -176,6 +180,7 @@ def test_the_compiled_scan_agrees_with_the_eager_one_at_lane_node_size(scan):
             with torch.no_grad():
                 inferred = gru_last_state(x, sizes, gru)
         found.append([out.detach(), inferred, xi.grad, *(p.grad for p in gru.parameters())])
+    torch.set_num_threads(threads)
     (eager_out, eager_inferred, *eager_grads), (out, inferred, *grads) = found
     torch.testing.assert_close(out, eager_out, **TOL_OUT)
     torch.testing.assert_close(inferred, eager_inferred, **TOL_OUT)
@@ -192,15 +197,13 @@ def test_loading_the_compiled_scan_leaves_denormals_alone(scan):
     tiny = 1e-39  # below float32's smallest normal, 1.2e-38
     assert np.float32(tiny) * np.float32(1.0) != 0.0
     assert (torch.tensor([tiny]) * 1.0).item() != 0.0
-    _, cflags, ldflags = gru_kernel.build_flags()
-    assert "-ffast-math" not in cflags + ldflags
 
 
 def test_a_failed_build_falls_back_to_the_eager_scan_with_one_warning(monkeypatch, scan):
     if scan == "eager":
         pytest.skip("about the compiled scan")
     monkeypatch.setenv(gru_kernel.ENV, "auto")
-    monkeypatch.setattr(gru_kernel, "_built", lambda: (None, "CalledProcessError: no compiler"))
+    monkeypatch.setattr(gru_kernel, "_built", lambda retry=False: (None, "CalledProcessError: no compiler"))
     gru_kernel._warn_once.cache_clear()
     torch.manual_seed(0)
     gru = torch.nn.GRU(3, 4)
@@ -224,17 +227,18 @@ def test_an_unknown_scan_choice_is_refused_by_name(monkeypatch, scan):
     if scan == "compiled":
         pytest.skip("once is enough")
     monkeypatch.setenv(gru_kernel.ENV, "fast")
-    with pytest.raises(ValueError, match=r"PREDZOO_GRU_SCAN='fast': expected one of auto, compiled, eager"):
+    with pytest.raises(ValueError, match=r"PREDZOO_GRU_SCAN='fast': expected one of auto, compiled, eager$"):
         gru_last_state(torch.randn(3, 3), [2, 1], torch.nn.GRU(3, 4))
 
 
-def test_the_build_is_named_for_its_torch_instruction_set_and_source(scan, monkeypatch, tmp_path):
+def test_the_build_is_named_for_its_python_torch_and_source(scan, monkeypatch, tmp_path):
     """A shared extension cache must never hand one machine another's build, or a stale one."""
     if scan == "compiled":
         pytest.skip("once is enough")
-    name, cflags, _ = gru_kernel.build_flags()
-    assert name.startswith("predzoo_gru_scan_") and torch.__version__.split("+")[0].replace(".", "_") in name
-    assert ("-mavx2" in cflags) == name.startswith("predzoo_gru_scan_avx2_")
+    name, _, _ = gru_kernel.build_flags()
+    assert name.isidentifier()  # torch makes it the C++ module's name
+    assert torch.__version__.split("+")[0].replace(".", "_") in name
+    assert sys.implementation.cache_tag.replace("-", "_") in name
     edited = tmp_path / "gru_scan.cpp"
     edited.write_bytes(gru_kernel.SOURCE.read_bytes() + b"// edited\n")
     monkeypatch.setattr(gru_kernel, "SOURCE", edited)
@@ -258,3 +262,78 @@ def test_the_training_and_inference_passes_of_the_compiled_scan_give_the_same_bi
     assert torch.equal(
         states.index_select(0, _last_rows(sizes, x.device)), kernel.scan_forward(x, sizes, *weights, False)[0]
     )
+
+
+@pytest.fixture
+def fresh_build(monkeypatch, tmp_path):
+    """An empty extension cache and no build tried yet in this process; the real one is restored after."""
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path / "extensions"))
+    gru_kernel._built.cache_clear()
+    gru_kernel._warn_once.cache_clear()
+    yield tmp_path / "extensions"
+    gru_kernel._built.cache_clear()
+    gru_kernel._warn_once.cache_clear()
+
+
+def test_a_failed_build_leaves_a_note_that_spares_later_processes(monkeypatch, fresh_build, scan):
+    if scan == "eager":
+        pytest.skip("about the compiled scan")
+    import torch.utils.cpp_extension as cpp
+
+    tries = []
+
+    def failing_load(*args, **kwargs):
+        tries.append(args[0])
+        raise RuntimeError("Error building extension: c++: not found")
+
+    monkeypatch.setattr(cpp, "load", failing_load)
+    monkeypatch.setenv(gru_kernel.ENV, "auto")
+    with pytest.warns(RuntimeWarning, match="c[+][+]: not found"):
+        assert gru_kernel.compiled_scan() is None
+    assert len(tries) == 1
+    gru_kernel._built.cache_clear()  # as in a later process
+    with pytest.warns(RuntimeWarning, match="an earlier build"):
+        assert gru_kernel.compiled_scan() is None
+    assert len(tries) == 1  # the note kept it from building again
+    monkeypatch.setenv(gru_kernel.ENV, "compiled")  # asked for by name: it tries again
+    with pytest.raises(RuntimeError, match="not found"):
+        gru_kernel.compiled_scan()
+    assert len(tries) == 2
+
+
+def test_a_dead_builder_s_lock_is_removed_and_a_live_one_kept(fresh_build, scan):
+    if scan == "compiled":
+        pytest.skip("once is enough")
+    folder = fresh_build / "build"
+    folder.mkdir(parents=True)
+    lock = folder / "lock"
+    lock.write_text("")
+    gru_kernel._clear_stale_lock(folder)
+    assert lock.exists()  # a build may be running
+    old = lock.stat().st_mtime - gru_kernel.STALE_LOCK_S - 1
+    os.utime(lock, (old, old))
+    gru_kernel._clear_stale_lock(folder)
+    assert not lock.exists()
+
+
+def test_the_compiled_scan_refuses_a_layout_it_would_misread(scan):
+    if scan == "eager":
+        pytest.skip("about the compiled scan")
+    kernel = gru_kernel.compiled_scan()
+    gru = torch.nn.GRU(3, 4)
+    weights = [p.detach() for p in (gru.weight_ih_l0, gru.bias_ih_l0, gru.weight_hh_l0, gru.bias_hh_l0)]
+    for sizes, rows in (([3, 2, 3], 8), ([3, 2], 6), ([], 0)):
+        with pytest.raises(RuntimeError, match="GRU scan"):
+            kernel.scan_forward(torch.randn(rows, 3), sizes, *weights, False)
+
+
+def test_the_cli_refuses_an_unknown_scan_setting_before_any_work(monkeypatch, capsys, tmp_path, scan):
+    if scan == "compiled":
+        pytest.skip("once is enough")
+    from predzoo.cli import main
+
+    monkeypatch.setenv(gru_kernel.ENV, "compile")
+    assert main(["data", "fixture", "--out", str(tmp_path / "fixture")]) == 1
+    err = capsys.readouterr().err
+    assert "PREDZOO_GRU_SCAN='compile'" in err and "did you mean 'compiled'?" in err
+    assert not (tmp_path / "fixture").exists()

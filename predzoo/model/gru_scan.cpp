@@ -105,6 +105,19 @@ void backward_rows(int64_t m, int64_t H, const float *__restrict dh, const float
   }
 }
 
+// The packed layout the loops rely on (their __restrict pointers too): a first step, steps that never
+// grow, rows that add up to x's; float32 throughout.
+void check_layout(const at::Tensor &x, const std::vector<int64_t> &bs, const at::Tensor &w_hh) {
+  TORCH_CHECK(!bs.empty() && bs[0] > 0, "GRU scan: batch_sizes must start with a positive step");
+  int64_t total = 0;
+  for (size_t t = 0; t < bs.size(); t++) {
+    TORCH_CHECK(bs[t] > 0 && (t == 0 || bs[t] <= bs[t - 1]), "GRU scan: batch_sizes must be positive and non-increasing");
+    total += bs[t];
+  }
+  TORCH_CHECK(x.dim() == 2 && x.size(0) == total, "GRU scan: x must hold sum(batch_sizes) rows");
+  TORCH_CHECK(x.scalar_type() == at::kFloat && w_hh.scalar_type() == at::kFloat, "GRU scan: float32 only");
+}
+
 }  // namespace
 
 // Returns the state after every packed row's step, and (train) the gates and derivatives the backward
@@ -112,8 +125,9 @@ void backward_rows(int64_t m, int64_t H, const float *__restrict dh, const float
 std::vector<at::Tensor> scan_forward(const at::Tensor &x_, const std::vector<int64_t> &bs, const at::Tensor &w_ih,
                                      const at::Tensor &b_ih, const at::Tensor &w_hh, const at::Tensor &b_hh,
                                      bool train) {
+  check_layout(x_, bs, w_hh);
   const at::Tensor x = x_.contiguous();
-  const int64_t H = w_hh.size(1), n = bs.empty() ? 0 : bs[0];
+  const int64_t H = w_hh.size(1), n = bs[0];
   const auto opt = x.options();
   at::Tensor states = at::empty({x.size(0), H}, opt), rz, d_gate, d_tanh;
   if (train) {
@@ -157,8 +171,10 @@ std::vector<at::Tensor> scan_backward(const at::Tensor &grad_h_, const at::Tenso
                                       const at::Tensor &w_ih, const at::Tensor &w_hh, const at::Tensor &states,
                                       const at::Tensor &rz, const at::Tensor &d_gate, const at::Tensor &d_tanh,
                                       bool need_x) {
+  check_layout(x, bs, w_hh);
   const at::Tensor grad_h = grad_h_.contiguous();
   const int64_t H = w_hh.size(1), n = bs[0], T = static_cast<int64_t>(bs.size());
+  TORCH_CHECK(grad_h.dim() == 2 && grad_h.size(0) == n && grad_h.size(1) == H, "GRU scan: grad_h must be (batch_sizes[0], H)");
   std::vector<int64_t> starts(T, 0);
   for (int64_t t = 1; t < T; t++) starts[t] = starts[t - 1] + bs[t - 1];
   const auto opt = x.options();
@@ -193,7 +209,8 @@ std::vector<at::Tensor> scan_backward(const at::Tensor &grad_h_, const at::Tenso
   return {d_x, d_w_ih, d_b_ih, d_w_hh, d_b_hh};
 }
 
+// Both release the interpreter lock while they run, as torch's own operators do.
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("scan_forward", &scan_forward, "packed GRU scan, forward");
-  m.def("scan_backward", &scan_backward, "packed GRU scan, backward");
+  m.def("scan_forward", &scan_forward, "packed GRU scan, forward", py::call_guard<py::gil_scoped_release>());
+  m.def("scan_backward", &scan_backward, "packed GRU scan, backward", py::call_guard<py::gil_scoped_release>());
 }
