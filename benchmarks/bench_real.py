@@ -143,9 +143,12 @@ def measure(
     Under torch's deterministic CPU kernels, as ``predzoo.training.trainer.train`` runs (about 5 % faster
     than the default kernels on this batch: the serial ``index_put`` backward beats the atomic one).
     """
-    from predzoo.seeding import deterministic_kernels
+    try:
+        from predzoo.seeding import deterministic_kernels
+    except ImportError:  # a checkout from before 17 December, whose trainer ran the default kernels
+        deterministic_kernels = None
 
-    with deterministic_kernels(device):
+    with deterministic_kernels(device) if deterministic_kernels else contextlib.nullcontext():
         return _measure(
             batch,
             samples=samples,
@@ -169,11 +172,9 @@ def _measure(
     seed: int,
     checkpoint: str | Path | None,
 ) -> dict[str, float]:
-    from predzoo.registry import build_predictor
-
     dev = torch.device(device)
     torch.manual_seed(seed)
-    model = build_predictor("gat2", "pgp", train_samples=samples, eval_samples=samples)
+    model = _gat2_pgp(samples)
     if checkpoint is not None:
         model.load_state_dict(torch.load(checkpoint, map_location="cpu", weights_only=False)["model"])
     model = model.to(dev)
@@ -224,6 +225,19 @@ def _measure(
     if dev.type == "cuda":
         out["peak_mb"] = torch.cuda.max_memory_allocated(dev) / 2**20
     return out
+
+
+def _gat2_pgp(samples: int) -> Any:
+    """A fresh gat2 + pgp model drawing ``samples`` trajectories, in this checkout's API or in that of
+    the checkouts before 17 December (``Predictor.from_presets``, one ``num_samples``), so that the
+    issue's baseline (main@06b2669) can be timed by this script."""
+    try:
+        from predzoo.registry import build_predictor
+    except ImportError:
+        from predzoo.model.predictor import Predictor
+
+        return Predictor.from_presets("gat2", "pgp", num_samples=samples)
+    return build_predictor("gat2", "pgp", train_samples=samples, eval_samples=samples)
 
 
 def _table(results: dict[str, dict[str, float]]) -> str:

@@ -82,19 +82,19 @@ void infer_rows(int64_t m, int64_t H, const float *__restrict gi, const float *_
   }
 }
 
-// One step back for rows [0, m): gradients of the input and hidden pre-activations, and z * dh (the
-// part of dh that flows straight to the previous state).
-void backward_rows(int64_t m, int64_t H, const float *__restrict dh, const float *__restrict rz,
+// One step back for rows [0, m): gradients of the input and hidden pre-activations; dh is replaced by
+// z * dh, the part of it that flows straight to the previous state (the caller adds the rest).
+void backward_rows(int64_t m, int64_t H, float *__restrict dh, const float *__restrict rz,
                    const float *__restrict d_gate, const float *__restrict d_tanh, float *__restrict d_gi,
-                   float *__restrict d_gh, float *__restrict gz) {
+                   float *__restrict d_gh) {
   for (int64_t i = 0; i < m; i++) {
-    const float *g = dh + i * H, *s = rz + i * 2 * H, *dg = d_gate + i * 2 * H, *dt = d_tanh + i * H;
-    float *di = d_gi + i * 3 * H, *dq = d_gh + i * 3 * H, *o = gz + i * H;
+    const float *s = rz + i * 2 * H, *dg = d_gate + i * 2 * H, *dt = d_tanh + i * H;
+    float *g = dh + i * H, *di = d_gi + i * 3 * H, *dq = d_gh + i * 3 * H;
     for (int64_t j = 0; j < H; j++) {
       const float gj = g[j], through = gj * s[H + j];
       const float dn = (gj - through) * dt[j];  // h' = (1 - z) n + z h
       const float dr = dn * dg[j], dz = gj * dg[H + j];
-      o[j] = through;
+      g[j] = through;
       di[j] = dr;
       di[H + j] = dz;
       di[2 * H + j] = dn;
@@ -182,17 +182,18 @@ std::vector<at::Tensor> scan_backward(const at::Tensor &grad_h_, const at::Tenso
   at::Tensor d_w_ih = at::zeros_like(w_ih), d_w_hh = at::zeros_like(w_hh);
   at::Tensor d_b_ih = at::zeros({3 * H}, opt), d_b_hh = at::zeros({3 * H}, opt);
   at::Tensor d_gi = at::empty({n, 3 * H}, opt), d_gh = at::empty({n, 3 * H}, opt);
-  at::Tensor dh = at::zeros({n, H}, opt), gz = at::empty({n, H}, opt);
+  at::Tensor dh = at::zeros({n, H}, opt);
   for (int64_t t = T - 1; t >= 0; t--) {
     const int64_t m = bs[t], ending = t + 1 < T ? bs[t + 1] : 0, s = starts[t];
     if (m > ending)  // sequences whose last step is t start their gradient here
       dh.narrow(0, ending, m - ending).copy_(grad_h.narrow(0, ending, m - ending));
-    const float *g = dh.data_ptr<float>(), *gates = rz.data_ptr<float>() + s * 2 * H;
+    float *g = dh.data_ptr<float>();
+    const float *gates = rz.data_ptr<float>() + s * 2 * H;
     const float *dg = d_gate.data_ptr<float>() + s * 2 * H, *dt = d_tanh.data_ptr<float>() + s * H;
-    float *di = d_gi.data_ptr<float>(), *dq = d_gh.data_ptr<float>(), *through = gz.data_ptr<float>();
+    float *di = d_gi.data_ptr<float>(), *dq = d_gh.data_ptr<float>();
     at::parallel_for(0, m, kGrain, [&](int64_t lo, int64_t hi) {
       backward_rows(hi - lo, H, g + lo * H, gates + lo * 2 * H, dg + lo * 2 * H, dt + lo * H, di + lo * 3 * H,
-                    dq + lo * 3 * H, through + lo * H);
+                    dq + lo * 3 * H);
     });
     const at::Tensor d_gi_m = d_gi.narrow(0, 0, m), d_gh_m = d_gh.narrow(0, 0, m);
     if (t) d_w_hh.addmm_(d_gh_m.t(), states.narrow(0, starts[t - 1], m));  // the first step starts at zero
@@ -203,8 +204,7 @@ std::vector<at::Tensor> scan_backward(const at::Tensor &grad_h_, const at::Tenso
       at::Tensor d_x_m = d_x.narrow(0, s, m);
       at::mm_out(d_x_m, d_gi_m, w_ih);
     }
-    at::Tensor dh_m = dh.narrow(0, 0, m);
-    at::addmm_out(dh_m, gz.narrow(0, 0, m), d_gh_m, w_hh);
+    dh.narrow(0, 0, m).addmm_(d_gh_m, w_hh);  // in place: z * dh is already there
   }
   return {d_x, d_w_ih, d_b_ih, d_w_hh, d_b_hh};
 }
