@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import json
 import os
 import statistics
@@ -145,7 +146,10 @@ def measure(
     """
     try:
         from predzoo.seeding import deterministic_kernels
-    except ImportError:  # a checkout from before 17 December, whose trainer ran the default kernels
+    except ImportError as exc:  # a checkout from before 17 December, whose trainer ran the default kernels
+        if exc.name != "predzoo.seeding":
+            raise
+        _note("this checkout has no deterministic kernels: timed with the default ones, as its trainer ran")
         deterministic_kernels = None
 
     with deterministic_kernels(device) if deterministic_kernels else contextlib.nullcontext():
@@ -227,13 +231,22 @@ def _measure(
     return out
 
 
+@functools.cache
+def _note(message: str) -> None:
+    """Say once on stderr how an older checkout is being timed."""
+    print(f"bench_real: {message}", file=sys.stderr)
+
+
 def _gat2_pgp(samples: int) -> Any:
     """A fresh gat2 + pgp model drawing ``samples`` trajectories, in this checkout's API or in that of
     the checkouts before 17 December (``Predictor.from_presets``, one ``num_samples``), so that the
     issue's baseline (main@06b2669) can be timed by this script."""
     try:
         from predzoo.registry import build_predictor
-    except ImportError:
+    except ImportError as exc:
+        if exc.name != "predzoo.registry":
+            raise
+        _note("this checkout has no build_predictor: built by Predictor.from_presets, one num_samples")
         from predzoo.model.predictor import Predictor
 
         return Predictor.from_presets("gat2", "pgp", num_samples=samples)

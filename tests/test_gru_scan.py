@@ -14,7 +14,10 @@ from __future__ import annotations
 import os
 import shutil
 import sys
+import time
 import warnings
+from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 import pytest
@@ -31,13 +34,21 @@ TOL_GRAD = {"atol": 1e-4, "rtol": 1e-4}
 HAS_COMPILER = shutil.which(os.environ.get("CXX", "c++")) is not None  # what torch builds with
 
 
-@pytest.fixture(autouse=True, params=["eager", "compiled"])
+@pytest.fixture(params=["eager", "compiled"])
 def scan(request, monkeypatch):
-    """Each test once per scan; where a compiler is installed the compiled scan must build."""
+    """A test that takes it runs once per scan; where a compiler is installed the compiled scan must build."""
     if request.param == "compiled" and not HAS_COMPILER:
         pytest.skip("no C++ compiler: the compiled scan cannot be built here")
     monkeypatch.setenv(gru_kernel.ENV, request.param)
     return request.param
+
+
+@pytest.fixture
+def compiled(monkeypatch):
+    """For the tests about the compiled scan alone."""
+    if not HAS_COMPILER:
+        pytest.skip("no C++ compiler: the compiled scan cannot be built here")
+    monkeypatch.setenv(gru_kernel.ENV, "compiled")
 
 
 def _run(enc: SequenceEncoder, path: str, x: torch.Tensor, mask: torch.Tensor, weight: torch.Tensor):
@@ -61,7 +72,7 @@ def assert_equivalent(enc: SequenceEncoder, x: torch.Tensor, mask: torch.Tensor)
 
 
 @pytest.mark.parametrize("seed", range(4))
-def test_random_masks(seed):
+def test_random_masks(seed, scan):
     g = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
     enc = SequenceEncoder(5, 16, 32)
@@ -79,13 +90,13 @@ def test_random_masks(seed):
     ],
     ids=["full", "one-step-or-none", "single-step"],
 )
-def test_edge_masks(mask):
+def test_edge_masks(mask, scan):
     torch.manual_seed(0)
     enc = SequenceEncoder(3, 4, 5)
     assert_equivalent(enc, torch.randn(*mask.shape, 3), mask)
 
 
-def test_no_valid_step_gives_zeros_that_no_weight_takes_part_in():
+def test_no_valid_step_gives_zeros_that_no_weight_takes_part_in(scan):
     enc = SequenceEncoder(3, 4, 5)
     out = enc.packed(torch.randn(4, 6, 3), torch.zeros(4, 6, dtype=torch.bool))
     assert torch.equal(out, torch.zeros(4, 5))
@@ -109,7 +120,7 @@ def test_float64_gradcheck_of_the_scan_with_unequal_lengths():
     assert torch.autograd.gradcheck(scan, inputs)
 
 
-def test_gradients_reach_the_weights_when_the_input_needs_none():
+def test_gradients_reach_the_weights_when_the_input_needs_none(scan):
     torch.manual_seed(1)
     enc = SequenceEncoder(3, 4, 5)
     x, mask = torch.randn(7, 6, 3), torch.rand(7, 6) < 0.7
@@ -121,7 +132,7 @@ def test_gradients_reach_the_weights_when_the_input_needs_none():
         torch.testing.assert_close(a, b, **TOL_GRAD)
 
 
-def test_fixture_batch_sequences():
+def test_fixture_batch_sequences(scan):
     """Lane nodes, agents and the target of a collated batch: the encoder's three real inputs."""
     torch.manual_seed(0)
     batch = collate(random_batch_samples(0, 6, num_agents=5, depth=3))
@@ -134,7 +145,7 @@ def test_fixture_batch_sequences():
         assert_equivalent(enc, x.reshape(-1, *x.shape[-2:]), mask.reshape(-1, mask.shape[-1]))
 
 
-def test_packed_layout_matches_pack_padded_sequence():
+def test_packed_layout_matches_pack_padded_sequence(scan):
     """The scan's input layout is ``PackedSequence``'s: ``nn.GRU`` on the same packed data agrees."""
     torch.manual_seed(0)
     gru = torch.nn.GRU(4, 6)
@@ -156,10 +167,8 @@ def test_the_scan_runs_on_another_device_than_the_cpu():
         assert gru_last_state(x, [4, 3, 2], gru).device.type == "meta"
 
 
-def test_the_compiled_scan_agrees_with_the_eager_one_at_lane_node_size(scan):
+def test_the_compiled_scan_agrees_with_the_eager_one_at_lane_node_size(compiled):
     """Lane-node sized: 600 sequences of 1 to 17 steps, input 16, hidden 32, outputs and every gradient."""
-    if scan == "eager":
-        pytest.skip("compares the two scans")
     g = torch.Generator().manual_seed(5)
     torch.manual_seed(5)
     gru = torch.nn.GRU(16, 32)
@@ -170,17 +179,19 @@ def test_the_compiled_scan_agrees_with_the_eager_one_at_lane_node_size(scan):
     found = []
     threads = torch.get_num_threads()
     torch.set_num_threads(2)  # the rows split into chunks, as on the 2-core machine
-    for kind in ("eager", "compiled"):
-        gru.zero_grad(set_to_none=True)
-        xi = x.clone().requires_grad_()
-        with pytest.MonkeyPatch.context() as mp:
-            mp.setenv(gru_kernel.ENV, kind)
-            out = gru_last_state(xi, sizes, gru)
-            (out * weight).sum().backward()
-            with torch.no_grad():
-                inferred = gru_last_state(x, sizes, gru)
-        found.append([out.detach(), inferred, xi.grad, *(p.grad for p in gru.parameters())])
-    torch.set_num_threads(threads)
+    try:
+        for kind in ("eager", "compiled"):
+            gru.zero_grad(set_to_none=True)
+            xi = x.clone().requires_grad_()
+            with pytest.MonkeyPatch.context() as mp:
+                mp.setenv(gru_kernel.ENV, kind)
+                out = gru_last_state(xi, sizes, gru)
+                (out * weight).sum().backward()
+                with torch.no_grad():
+                    inferred = gru_last_state(x, sizes, gru)
+            found.append([out.detach(), inferred, xi.grad, *(p.grad for p in gru.parameters())])
+    finally:
+        torch.set_num_threads(threads)
     (eager_out, eager_inferred, *eager_grads), (out, inferred, *grads) = found
     torch.testing.assert_close(out, eager_out, **TOL_OUT)
     torch.testing.assert_close(inferred, eager_inferred, **TOL_OUT)
@@ -188,20 +199,16 @@ def test_the_compiled_scan_agrees_with_the_eager_one_at_lane_node_size(scan):
         torch.testing.assert_close(a, b, **TOL_GRAD)
 
 
-def test_loading_the_compiled_scan_leaves_denormals_alone(scan):
+def test_loading_the_compiled_scan_leaves_denormals_alone(compiled):
     """GCC < 13 links a shared library built with -ffast-math so that loading it turns on flush-to-zero
     for the whole process: torch's and numpy's arithmetic must keep their denormals."""
-    if scan == "eager":
-        pytest.skip("about the compiled scan")
     assert gru_kernel.compiled_scan() is not None
     tiny = 1e-39  # below float32's smallest normal, 1.2e-38
     assert np.float32(tiny) * np.float32(1.0) != 0.0
     assert (torch.tensor([tiny]) * 1.0).item() != 0.0
 
 
-def test_a_failed_build_falls_back_to_the_eager_scan_with_one_warning(monkeypatch, scan):
-    if scan == "eager":
-        pytest.skip("about the compiled scan")
+def test_a_failed_build_falls_back_to_the_eager_scan_with_one_warning(monkeypatch, compiled):
     monkeypatch.setenv(gru_kernel.ENV, "auto")
     monkeypatch.setattr(gru_kernel, "_built", lambda retry=False: (None, "CalledProcessError: no compiler"))
     gru_kernel._warn_once.cache_clear()
@@ -223,18 +230,14 @@ def test_a_failed_build_falls_back_to_the_eager_scan_with_one_warning(monkeypatc
     gru_kernel._warn_once.cache_clear()
 
 
-def test_an_unknown_scan_choice_is_refused_by_name(monkeypatch, scan):
-    if scan == "compiled":
-        pytest.skip("once is enough")
+def test_an_unknown_scan_choice_is_refused_by_name(monkeypatch):
     monkeypatch.setenv(gru_kernel.ENV, "fast")
     with pytest.raises(ValueError, match=r"PREDZOO_GRU_SCAN='fast': expected one of auto, compiled, eager$"):
         gru_last_state(torch.randn(3, 3), [2, 1], torch.nn.GRU(3, 4))
 
 
-def test_the_build_is_named_for_its_python_torch_and_source(scan, monkeypatch, tmp_path):
+def test_the_build_is_named_for_its_python_torch_and_source(monkeypatch, tmp_path):
     """A shared extension cache must never hand one machine another's build, or a stale one."""
-    if scan == "compiled":
-        pytest.skip("once is enough")
     name, _, _ = gru_kernel.build_flags()
     assert name.isidentifier()  # torch makes it the C++ module's name
     assert torch.__version__.split("+")[0].replace(".", "_") in name
@@ -245,10 +248,8 @@ def test_the_build_is_named_for_its_python_torch_and_source(scan, monkeypatch, t
     assert gru_kernel.build_flags()[0] != name
 
 
-def test_the_training_and_inference_passes_of_the_compiled_scan_give_the_same_bits(scan):
+def test_the_training_and_inference_passes_of_the_compiled_scan_give_the_same_bits(compiled):
     """Predictions without autograd must be the bits of the autograd pass (test_model_decoders)."""
-    if scan == "eager":
-        pytest.skip("about the compiled scan")
     from predzoo.model.gru import _last_rows
 
     kernel = gru_kernel.compiled_scan()
@@ -275,50 +276,100 @@ def fresh_build(monkeypatch, tmp_path):
     gru_kernel._warn_once.cache_clear()
 
 
-def test_a_failed_build_leaves_a_note_that_spares_later_processes(monkeypatch, fresh_build, scan):
-    if scan == "eager":
-        pytest.skip("about the compiled scan")
+#: the shape of torch's report when a build fails: ninja's last line says nothing, the compiler's does
+TORCH_REPORT = """Error building extension 'predzoo_gru_scan_x': [1/2] c++ -MMD -MF gru_scan.o.d -O3 -c gru_scan.cpp
+FAILED: gru_scan.o
+gru_scan.cpp:8:10: fatal error: torch/extension.h: No such file or directory
+compilation terminated.
+ninja: build stopped: subcommand failed."""
+
+
+def _build_folder() -> Path:
+    import torch.utils.cpp_extension as cpp
+
+    return Path(cpp._get_build_directory(gru_kernel.build_flags()[0], verbose=False))
+
+
+def test_a_failed_build_leaves_a_note_that_spares_later_processes(monkeypatch, fresh_build):
     import torch.utils.cpp_extension as cpp
 
     tries = []
 
     def failing_load(*args, **kwargs):
         tries.append(args[0])
-        raise RuntimeError("Error building extension: c++: not found")
+        raise RuntimeError(TORCH_REPORT)
+
+    def later_process() -> ModuleType | None:
+        gru_kernel._built.cache_clear()
+        gru_kernel._warn_once.cache_clear()
+        return gru_kernel.compiled_scan()
 
     monkeypatch.setattr(cpp, "load", failing_load)
     monkeypatch.setenv(gru_kernel.ENV, "auto")
-    with pytest.warns(RuntimeWarning, match="c[+][+]: not found"):
+    with pytest.warns(RuntimeWarning, match=r"fatal error: torch/extension[.]h: No such file") as caught:
         assert gru_kernel.compiled_scan() is None
+    assert "build stopped" not in str(caught[0].message)
     assert len(tries) == 1
-    gru_kernel._built.cache_clear()  # as in a later process
-    with pytest.warns(RuntimeWarning, match="an earlier build"):
-        assert gru_kernel.compiled_scan() is None
+    with pytest.warns(
+        RuntimeWarning,
+        match=r"fatal error: torch/extension[.]h: No such file or directory [(]an earlier build",
+    ):
+        assert later_process() is None
     assert len(tries) == 1  # the note kept it from building again
-    monkeypatch.setenv(gru_kernel.ENV, "compiled")  # asked for by name: it tries again
-    with pytest.raises(RuntimeError, match="not found"):
-        gru_kernel.compiled_scan()
-    assert len(tries) == 2
+    note = _build_folder() / gru_kernel.FAILED_NOTE
+    assert "No such file" in note.read_text() and "build stopped" in note.read_text()  # torch's whole report
+
+    toolchain = gru_kernel._toolchain()
+    monkeypatch.setattr(gru_kernel, "_toolchain", lambda: toolchain + " (a compiler installed since)")
+    with pytest.warns(RuntimeWarning, match="fatal error"):
+        assert later_process() is None
+    assert len(tries) == 2  # another toolchain: tried again (and noted again, for it)
+
+    old = time.time() - gru_kernel.NOTE_TTL_S - 1
+    os.utime(note, (old, old))
+    with pytest.warns(RuntimeWarning, match="fatal error"):
+        assert later_process() is None
+    assert len(tries) == 3  # a day-old failure may have passed: tried again
+
+    monkeypatch.setenv(gru_kernel.ENV, "compiled")  # asked for by name: it tries again at once
+    with pytest.raises(RuntimeError, match=r"fatal error: torch/extension[.]h"):
+        later_process()
+    assert len(tries) == 4
 
 
-def test_a_dead_builder_s_lock_is_removed_and_a_live_one_kept(fresh_build, scan):
-    if scan == "compiled":
-        pytest.skip("once is enough")
+def test_an_existing_build_is_loaded_whatever_a_note_says(monkeypatch, fresh_build):
+    import torch.utils.cpp_extension as cpp
+
+    loaded = ModuleType("built")
+    monkeypatch.setattr(cpp, "load", lambda *args, **kwargs: loaded)
+    monkeypatch.setenv(gru_kernel.ENV, "auto")
+    folder = _build_folder()
+    (folder / f"{gru_kernel.build_flags()[0]}.so").write_bytes(
+        b""
+    )  # built by a process that raced the failed one
+    note = folder / gru_kernel.FAILED_NOTE
+    note.write_text(f"{gru_kernel._toolchain()}\nRuntimeError\n{TORCH_REPORT}\n")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert gru_kernel.compiled_scan() is loaded
+    assert not note.exists()
+
+
+def test_builds_take_turns_and_a_dead_builder_s_lock_is_removed(fresh_build, capsys):
+    fcntl = pytest.importorskip("fcntl")
     folder = fresh_build / "build"
     folder.mkdir(parents=True)
-    lock = folder / "lock"
-    lock.write_text("")
-    gru_kernel._clear_stale_lock(folder)
-    assert lock.exists()  # a build may be running
-    old = lock.stat().st_mtime - gru_kernel.STALE_LOCK_S - 1
-    os.utime(lock, (old, old))
-    gru_kernel._clear_stale_lock(folder)
-    assert not lock.exists()
+    (folder / "lock").write_text("")  # torch's, left by a builder killed mid-build: torch would wait forever
+    with gru_kernel._exclusive(folder):
+        assert not (folder / "lock").exists()
+        with open(folder / gru_kernel.GUARD, "a") as other, pytest.raises(BlockingIOError):
+            fcntl.flock(other.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)  # another process would wait here
+    assert "removed the lock of a build that died" in capsys.readouterr().err
+    with open(folder / gru_kernel.GUARD, "a") as other:
+        fcntl.flock(other.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)  # released on the way out
 
 
-def test_the_compiled_scan_refuses_a_layout_it_would_misread(scan):
-    if scan == "eager":
-        pytest.skip("about the compiled scan")
+def test_the_compiled_scan_refuses_a_layout_it_would_misread(compiled):
     kernel = gru_kernel.compiled_scan()
     gru = torch.nn.GRU(3, 4)
     weights = [p.detach() for p in (gru.weight_ih_l0, gru.bias_ih_l0, gru.weight_hh_l0, gru.bias_hh_l0)]
@@ -327,9 +378,7 @@ def test_the_compiled_scan_refuses_a_layout_it_would_misread(scan):
             kernel.scan_forward(torch.randn(rows, 3), sizes, *weights, False)
 
 
-def test_the_cli_refuses_an_unknown_scan_setting_before_any_work(monkeypatch, capsys, tmp_path, scan):
-    if scan == "compiled":
-        pytest.skip("once is enough")
+def test_the_cli_refuses_an_unknown_scan_setting_before_any_work(monkeypatch, capsys, tmp_path):
     from predzoo.cli import main
 
     monkeypatch.setenv(gru_kernel.ENV, "compile")

@@ -7,13 +7,14 @@ SUMO-town quick's 32-target batch that makes the encoder 14–17 % and a trainin
 1 or 2 threads (``benchmarks/RESULTS.md``, "Issue 10, seventh pass"). Off the CPU the encoder uses
 ``nn.GRU``.
 
-The first process that needs it builds it with :func:`torch.utils.cpp_extension.load` (about 30 s, with a
-C++ compiler and ninja; a line on stderr says so); later ones load it from torch's extension cache
+The first process that needs it builds it with :func:`torch.utils.cpp_extension.load` (under a minute,
+with a C++ compiler and ninja; a line on stderr says so); later ones load it from torch's extension cache
 (``TORCH_EXTENSIONS_DIR``, by default ``~/.cache/torch_extensions``). The build's name carries the
 machine's architecture, the instruction set it was compiled for, the Python and torch versions and a
 digest of the source, so machines sharing a cache never take each other's builds, and a changed source
-is built (and announced) afresh. A failed build leaves a note there that spares later processes the
-same failure.
+is built (and announced) afresh. Processes take turns on a build folder under a lock of predzoo's own,
+which also clears the lock of a builder that died. A failed build leaves a note there that spares later
+processes the same failure, until the compiler or ninja changes, a day passes, or ``compiled`` asks.
 
 ``PREDZOO_GRU_SCAN`` chooses: ``auto`` (the default: compiled where it builds, else the eager scan with
 one warning), ``compiled`` (an error where it cannot be built), ``eager``.
@@ -45,10 +46,14 @@ from predzoo.errors import SettingError, did_you_mean
 ENV = "PREDZOO_GRU_SCAN"
 CHOICES = ("auto", "compiled", "eager")
 SOURCE = Path(__file__).with_name("gru_scan.cpp")
-#: left in the build folder by a failed build, with the reason
+#: left in the build folder by a failed build: the toolchain it ran, then torch's report
 FAILED_NOTE = "predzoo-build-failed.txt"
-#: a build lock older than this is a dead builder's (a build takes ~30 s)
-STALE_LOCK_S = 600
+#: a failure note older than this is tried again: the failure may have passed (a full disk, say)
+NOTE_TTL_S = 24 * 3600
+#: predzoo's own lock file in the build folder (see ``_exclusive``)
+GUARD = "predzoo-build.lock"
+#: what the first build takes, for the line that announces it (measured: 30-55 s on 2 cores)
+BUILD_TIME = "under a minute"
 
 
 def choice() -> str:
@@ -105,47 +110,107 @@ def build_flags() -> tuple[str, list[str], list[str]]:
 
 @functools.cache
 def _built(retry: bool = False) -> tuple[ModuleType | None, str]:
-    """The module and ``""``, or ``None`` and why the build failed (kept: a process tries once)."""
+    """The module and ``""``, or ``None`` and why the build failed (kept: a process tries once).
+
+    An existing build is always loaded. Without one, a failure note from the same toolchain, less than
+    ``NOTE_TTL_S`` old, stands for the build unless ``retry``.
+    """
     try:
-        from torch.utils.cpp_extension import _get_build_directory, load
+        from torch.utils.cpp_extension import _get_build_directory
 
         name, cflags, ldflags = build_flags()
         folder = Path(_get_build_directory(name, verbose=False))
-        failed = folder / FAILED_NOTE
-        if failed.exists() and not retry:
-            return None, failed.read_text().strip() + f" (an earlier build; {ENV}=compiled tries again)"
-        _clear_stale_lock(folder)
-        if not any(folder.glob(f"{name}*.so")):
-            print(
-                f"predzoo: compiling the CPU GRU scan for this machine once ({name}, ~30 s)", file=sys.stderr
-            )
-        try:
-            with _ninja_on_path():
-                module = load(name, [str(SOURCE)], extra_cflags=cflags, extra_ldflags=ldflags, verbose=False)
-        except Exception as exc:
-            reason = _reason(exc)
-            with contextlib.suppress(OSError):
-                failed.write_text(reason + "\n")
-            return None, reason
-        failed.unlink(missing_ok=True)
-        return module, ""
+        with _ninja_on_path(), _exclusive(folder):
+            built = any(folder.glob(f"{name}*.so"))
+            if not built and not retry and (earlier := _earlier_failure(folder / FAILED_NOTE)):
+                return None, earlier
+            if not built:
+                print(
+                    f"predzoo: compiling the CPU GRU scan for this machine once ({name}, {BUILD_TIME})",
+                    file=sys.stderr,
+                )
+            return _load(name, cflags, ldflags, folder / FAILED_NOTE)
     except Exception as exc:  # no setuptools, no source file, an unwritable cache: the eager scan serves
-        return None, _reason(exc)
+        return None, _reason(str(exc), type(exc).__name__)
 
 
-def _reason(exc: BaseException) -> str:
-    lines = str(exc).strip().splitlines()
-    return f"{type(exc).__name__}: {lines[-1] if lines else ''}"
+def _load(name: str, cflags: list[str], ldflags: list[str], note: Path) -> tuple[ModuleType | None, str]:
+    """Build (or load) through torch; a failure writes ``note``: the toolchain, then torch's whole report."""
+    from torch.utils.cpp_extension import load
+
+    try:
+        module = load(name, [str(SOURCE)], extra_cflags=cflags, extra_ldflags=ldflags, verbose=False)
+    except Exception as exc:
+        with contextlib.suppress(OSError):
+            note.write_text(f"{_toolchain()}\n{type(exc).__name__}\n{exc}\n")
+        return None, _reason(str(exc), type(exc).__name__)
+    note.unlink(missing_ok=True)
+    return module, ""
 
 
-def _clear_stale_lock(folder: Path) -> None:
-    """Remove torch's build lock if its builder died: torch waits on it forever, and a build takes a
-    minute at most, so a lock older than ``STALE_LOCK_S`` is a dead process's."""
-    lock = folder / "lock"
-    with contextlib.suppress(OSError):
-        if time.time() - lock.stat().st_mtime > STALE_LOCK_S:
-            lock.unlink()
-            print(f"predzoo: removed a stale build lock ({lock})", file=sys.stderr)
+def _earlier_failure(note: Path) -> str:
+    """Why an earlier build failed, if ``note`` says so for this toolchain and is recent; else ``""``."""
+    try:
+        toolchain, kind, report = [*note.read_text().split("\n", 2), "", ""][:3]
+        age = time.time() - note.stat().st_mtime
+    except OSError:
+        return ""
+    if toolchain != _toolchain() or age > NOTE_TTL_S:
+        return ""  # a compiler or ninja installed or changed since, or a failure that may have passed
+    return f"{_reason(report, kind)} (an earlier build, {note}; {ENV}=compiled tries again)"
+
+
+def _toolchain() -> str:
+    """The compiler and ninja a build would run, each with its file's modification time: installing or
+    upgrading either changes this line, and makes a failure note stale."""
+    tools = []
+    for tool in (os.environ.get("CXX", "c++"), "ninja"):
+        found = shutil.which(tool)
+        try:
+            real = os.path.realpath(found) if found else ""
+            tools.append(f"{tool}={real}@{int(os.stat(real).st_mtime)}" if real else f"{tool}=missing")
+        except OSError:
+            tools.append(f"{tool}=missing")
+    return " ".join(tools)
+
+
+#: a line of a build's report that says what went wrong
+_TELLING = re.compile(
+    r"error:|not found|no such file|cannot find|undefined reference|permission denied", re.I
+)
+
+
+def _reason(report: str, kind: str) -> str:
+    """One line of a build's report: its first compiler or linker error, else its last line (torch's
+    report ends with ninja's "build stopped: subcommand failed", which says nothing)."""
+    lines = [line.strip() for line in report.splitlines() if line.strip()]
+    telling = next((line for line in lines if _TELLING.search(line)), None)
+    return f"{kind}: {telling or (lines[-1] if lines else '')}"
+
+
+@contextlib.contextmanager
+def _exclusive(folder: Path) -> Iterator[None]:
+    """Hold predzoo's own lock on ``folder`` (``fcntl.flock``, which the kernel releases when its holder
+    dies) while building or loading, so that processes take turns. Every predzoo process builds only
+    under it, so a torch ``lock`` file found while holding it is a dead builder's: torch would wait on it
+    forever, so it is removed. Where ``fcntl`` is missing (Windows), only torch's own lock serves.
+    """
+    try:
+        import fcntl
+    except ImportError:
+        yield
+        return
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / GUARD, "a") as handle:
+        fcntl.flock(handle.fileno(), fcntl.LOCK_EX)
+        try:
+            dead = folder / "lock"
+            if dead.exists():
+                dead.unlink(missing_ok=True)
+                print(f"predzoo: removed the lock of a build that died ({dead})", file=sys.stderr)
+            yield
+        finally:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_UN)
 
 
 @contextlib.contextmanager
@@ -174,7 +239,7 @@ def _ninja_on_path() -> Iterator[None]:
 def _warn_once(reason: str) -> None:
     warnings.warn(
         f"predzoo: the compiled GRU scan could not be built ({reason}); the eager scan runs instead, "
-        f"a training step 5–12 % slower. It needs a C++ compiler and ninja; set {ENV}=eager to silence this.",
+        f"a training step slower. It needs a C++ compiler and ninja; set {ENV}=eager to silence this.",
         RuntimeWarning,
         stacklevel=3,
     )

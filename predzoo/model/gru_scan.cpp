@@ -105,9 +105,10 @@ void backward_rows(int64_t m, int64_t H, float *__restrict dh, const float *__re
   }
 }
 
-// The packed layout the loops rely on (their __restrict pointers too): a first step, steps that never
-// grow, rows that add up to x's; float32 throughout.
-void check_layout(const at::Tensor &x, const std::vector<int64_t> &bs, const at::Tensor &w_hh) {
+// What the loops' raw pointers rely on: the packed layout (a first step, steps that never grow, rows
+// that add up to x's), a GRU's weight shapes, float32 tensors in CPU memory.
+void check_layout(const at::Tensor &x, const std::vector<int64_t> &bs, const at::Tensor &w_ih,
+                  const at::Tensor &w_hh) {
   TORCH_CHECK(!bs.empty() && bs[0] > 0, "GRU scan: batch_sizes must start with a positive step");
   int64_t total = 0;
   for (size_t t = 0; t < bs.size(); t++) {
@@ -115,7 +116,19 @@ void check_layout(const at::Tensor &x, const std::vector<int64_t> &bs, const at:
     total += bs[t];
   }
   TORCH_CHECK(x.dim() == 2 && x.size(0) == total, "GRU scan: x must hold sum(batch_sizes) rows");
-  TORCH_CHECK(x.scalar_type() == at::kFloat && w_hh.scalar_type() == at::kFloat, "GRU scan: float32 only");
+  TORCH_CHECK(x.device().is_cpu() && w_ih.device().is_cpu() && w_hh.device().is_cpu(), "GRU scan: CPU tensors only");
+  TORCH_CHECK(x.scalar_type() == at::kFloat && w_ih.scalar_type() == at::kFloat && w_hh.scalar_type() == at::kFloat,
+              "GRU scan: float32 only");
+  const int64_t H = w_hh.size(1);
+  TORCH_CHECK(w_hh.dim() == 2 && w_hh.size(0) == 3 * H && w_ih.dim() == 2 && w_ih.size(0) == 3 * H &&
+                  w_ih.size(1) == x.size(1),
+              "GRU scan: weights must be (3H, input) and (3H, H)");
+}
+
+// The biases of the forward, and the backward's saved tensors, whose rows it walks by pointer.
+void check_rows(const at::Tensor &t, int64_t rows, int64_t width, const char *what) {
+  TORCH_CHECK(t.device().is_cpu() && t.scalar_type() == at::kFloat && t.is_contiguous() && t.numel() == rows * width,
+              "GRU scan: ", what, " must be a contiguous float32 CPU tensor of ", rows, " x ", width);
 }
 
 }  // namespace
@@ -125,9 +138,11 @@ void check_layout(const at::Tensor &x, const std::vector<int64_t> &bs, const at:
 std::vector<at::Tensor> scan_forward(const at::Tensor &x_, const std::vector<int64_t> &bs, const at::Tensor &w_ih,
                                      const at::Tensor &b_ih, const at::Tensor &w_hh, const at::Tensor &b_hh,
                                      bool train) {
-  check_layout(x_, bs, w_hh);
+  check_layout(x_, bs, w_ih, w_hh);
   const at::Tensor x = x_.contiguous();
   const int64_t H = w_hh.size(1), n = bs[0];
+  check_rows(b_ih, 1, 3 * H, "b_ih");
+  check_rows(b_hh, 1, 3 * H, "b_hh");
   const auto opt = x.options();
   at::Tensor states = at::empty({x.size(0), H}, opt), rz, d_gate, d_tanh;
   if (train) {
@@ -171,9 +186,13 @@ std::vector<at::Tensor> scan_backward(const at::Tensor &grad_h_, const at::Tenso
                                       const at::Tensor &w_ih, const at::Tensor &w_hh, const at::Tensor &states,
                                       const at::Tensor &rz, const at::Tensor &d_gate, const at::Tensor &d_tanh,
                                       bool need_x) {
-  check_layout(x, bs, w_hh);
+  check_layout(x, bs, w_ih, w_hh);
   const at::Tensor grad_h = grad_h_.contiguous();
-  const int64_t H = w_hh.size(1), n = bs[0], T = static_cast<int64_t>(bs.size());
+  const int64_t H = w_hh.size(1), n = bs[0], T = static_cast<int64_t>(bs.size()), rows = x.size(0);
+  check_rows(states, rows, H, "states");
+  check_rows(rz, rows, 2 * H, "rz");
+  check_rows(d_gate, rows, 2 * H, "d_gate");
+  check_rows(d_tanh, rows, H, "d_tanh");
   TORCH_CHECK(grad_h.dim() == 2 && grad_h.size(0) == n && grad_h.size(1) == H, "GRU scan: grad_h must be (batch_sizes[0], H)");
   std::vector<int64_t> starts(T, 0);
   for (int64_t t = 1; t < T; t++) starts[t] = starts[t - 1] + bs[t - 1];
@@ -184,9 +203,9 @@ std::vector<at::Tensor> scan_backward(const at::Tensor &grad_h_, const at::Tenso
   at::Tensor d_gi = at::empty({n, 3 * H}, opt), d_gh = at::empty({n, 3 * H}, opt);
   at::Tensor dh = at::zeros({n, H}, opt);
   for (int64_t t = T - 1; t >= 0; t--) {
-    const int64_t m = bs[t], ending = t + 1 < T ? bs[t + 1] : 0, s = starts[t];
-    if (m > ending)  // sequences whose last step is t start their gradient here
-      dh.narrow(0, ending, m - ending).copy_(grad_h.narrow(0, ending, m - ending));
+    const int64_t m = bs[t], running_next = t + 1 < T ? bs[t + 1] : 0, s = starts[t];
+    if (m > running_next)  // rows whose sequence ends at step t start their gradient here
+      dh.narrow(0, running_next, m - running_next).copy_(grad_h.narrow(0, running_next, m - running_next));
     float *g = dh.data_ptr<float>();
     const float *gates = rz.data_ptr<float>() + s * 2 * H;
     const float *dg = d_gate.data_ptr<float>() + s * 2 * H, *dt = d_tanh.data_ptr<float>() + s * H;
