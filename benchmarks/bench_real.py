@@ -150,9 +150,11 @@ def measure(
         if exc.name != "predzoo.seeding":
             raise
         _note("this checkout has no deterministic kernels: timed with the default ones, as its trainer ran")
-        deterministic_kernels = None
 
-    with deterministic_kernels(device) if deterministic_kernels else contextlib.nullcontext():
+        def deterministic_kernels(device: str) -> contextlib.AbstractContextManager[None]:
+            return contextlib.nullcontext()
+
+    with deterministic_kernels(device):
         return _measure(
             batch,
             samples=samples,

@@ -285,9 +285,7 @@ ninja: build stopped: subcommand failed."""
 
 
 def _build_folder() -> Path:
-    import torch.utils.cpp_extension as cpp
-
-    return Path(cpp._get_build_directory(gru_kernel.build_flags()[0], verbose=False))
+    return gru_kernel.build_folder(gru_kernel.build_flags()[0])
 
 
 def test_a_failed_build_leaves_a_note_that_spares_later_processes(monkeypatch, fresh_build):

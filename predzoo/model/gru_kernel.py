@@ -116,10 +116,8 @@ def _built(retry: bool = False) -> tuple[ModuleType | None, str]:
     ``NOTE_TTL_S`` old, stands for the build unless ``retry``.
     """
     try:
-        from torch.utils.cpp_extension import _get_build_directory
-
         name, cflags, ldflags = build_flags()
-        folder = Path(_get_build_directory(name, verbose=False))
+        folder = build_folder(name)
         with _ninja_on_path(), _exclusive(folder):
             built = any(folder.glob(f"{name}*.so"))
             if not built and not retry and (earlier := _earlier_failure(folder / FAILED_NOTE)):
@@ -132,6 +130,14 @@ def _built(retry: bool = False) -> tuple[ModuleType | None, str]:
             return _load(name, cflags, ldflags, folder / FAILED_NOTE)
     except Exception as exc:  # no setuptools, no source file, an unwritable cache: the eager scan serves
         return None, _reason(str(exc), type(exc).__name__)
+
+
+def build_folder(name: str) -> Path:
+    """Where torch builds and caches ``name`` (under ``TORCH_EXTENSIONS_DIR``); the notes and locks of
+    this module live there too."""
+    from torch.utils.cpp_extension import _get_build_directory  # private: any failure falls back to eager
+
+    return Path(_get_build_directory(name, verbose=False))
 
 
 def _load(name: str, cflags: list[str], ldflags: list[str], note: Path) -> tuple[ModuleType | None, str]:
