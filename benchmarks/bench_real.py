@@ -281,23 +281,6 @@ def _route_attention(side: str) -> Iterator[None]:
         AttentionPool.along_paths = fast  # type: ignore[method-assign]
 
 
-@contextlib.contextmanager
-def _gru_scan(side: str) -> Iterator[None]:
-    """Run the encoder's GRUs by the eager scan while ``side`` is ``reference``, else by the compiled one
-    (an error where it cannot be built, rather than eager timed against eager): ``PREDZOO_GRU_SCAN``,
-    read at every call."""
-    from predzoo.model.gru_kernel import ENV
-
-    before = os.environ.get(ENV)
-    os.environ[ENV] = "eager" if side == "reference" else "compiled"
-    try:
-        yield
-    finally:
-        if before is None:
-            del os.environ[ENV]
-        else:
-            os.environ[ENV] = before
-
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -323,15 +306,7 @@ def main(argv: list[str] | None = None) -> None:
         help="also time each case with the straightforward route attention "
         "(predzoo.testing.reference_along_paths), interleaved round by round in this process",
     )
-    parser.add_argument(
-        "--compare-gru",
-        action="store_true",
-        help="also time each case with the eager GRU scan against the compiled one "
-        "(predzoo.model.gru_kernel), interleaved round by round in this process",
-    )
     args = parser.parse_args(argv)
-    if args.compare_reference and args.compare_gru:
-        parser.error("--compare-reference and --compare-gru: one comparison at a time")
     if not args.cache:
         parser.error("--cache (or PREDZOO_BENCH_CACHE) is required")
     torch.set_num_threads(args.threads)
@@ -339,7 +314,7 @@ def main(argv: list[str] | None = None) -> None:
     results = {}
     for stage in args.stages:
         for s in args.samples if stage not in ("pretrain", "encoder") else args.samples[:1]:
-            if not (args.compare_reference or args.compare_gru):
+            if not args.compare_reference:
                 results[f"{stage} S={s}"] = measure(
                     batch,
                     samples=s,
@@ -352,7 +327,7 @@ def main(argv: list[str] | None = None) -> None:
             runs: dict[str, list[dict[str, float]]] = {"fast": [], "reference": []}
             for r in range(args.rounds):  # interleaved, so both sides see the same machine load
                 for side in ("fast", "reference") if r % 2 == 0 else ("reference", "fast"):
-                    with (_gru_scan if args.compare_gru else _route_attention)(side):
+                    with _route_attention(side):
                         runs[side].append(
                             measure(
                                 batch,

@@ -61,7 +61,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        check_gru_scan_setting()  # a misspelt PREDZOO_GRU_SCAN fails here, not after a data preparation
         return int(args.func(args) or 0)
     except (PredzooError, OSError) as exc:
         if _debug(args):
@@ -71,14 +70,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         err_console.print("[yellow]interrupted[/]; finished work is kept, rerun to resume")
         return 130
-
-
-def check_gru_scan_setting() -> None:
-    """Refuse an unknown ``PREDZOO_GRU_SCAN`` before any work (the model reads it at its first step)."""
-    if "PREDZOO_GRU_SCAN" in os.environ:  # imported only then: the check needs torch
-        from predzoo.model.gru_kernel import choice
-
-        choice()
 
 
 def _message(exc: BaseException) -> str:

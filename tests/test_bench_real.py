@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import os
-import shutil
 from pathlib import Path
 
 import pytest
@@ -55,23 +53,3 @@ def test_an_unknown_stage_is_refused(bench_real, val_cache):
     with pytest.raises(SystemExit):
         bench_real.main(["--cache", str(val_cache), "--stages", "warmup"])
 
-
-@pytest.mark.skipif(shutil.which(os.environ.get("CXX", "c++")) is None, reason="no C++ compiler")
-def test_the_gru_comparison_times_both_scans_and_restores_the_choice(
-    bench_real, val_cache, capsys, monkeypatch
-):
-    monkeypatch.setenv("PREDZOO_GRU_SCAN", "eager")  # neither side's own setting
-    threads = torch.get_num_threads()
-    try:
-        bench_real.main(
-            [
-                *("--cache", str(val_cache), "--samples", "20", "--rounds", "2", "--threads", "1"),
-                *("--stages", "encoder", "--compare-gru", "--json"),
-            ]
-        )
-    finally:
-        torch.set_num_threads(threads)
-    results = json.loads(capsys.readouterr().out)["results"]
-    assert set(results) == {"encoder S=20 fast", "encoder S=20 reference"}
-    assert all(r["step"] > 0 for r in results.values())
-    assert os.environ["PREDZOO_GRU_SCAN"] == "eager"

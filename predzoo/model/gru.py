@@ -3,7 +3,7 @@
 The encoder needs one number per sequence, the GRU state after its last valid step, of thousands of
 short sequences (≈ 2,900 lane nodes of up to 17 poses in a batch of 32 SUMO-town targets). On the CPU,
 ``nn.GRU`` steps every padded position and autograd records a dozen small kernels per time step, so
-its backward was the largest single cost of a training step (issue 10). This scan
+its backward was the largest single cost of a training step. This scan
 
 - steps only the rows still running (sequences sorted longest first, time-major and packed, the
   layout of :class:`torch.nn.utils.rnn.PackedSequence`), so padding costs nothing;
@@ -17,10 +17,6 @@ b_hn))``, ``h' = (1 − z) ⊙ n + z ⊙ h``, tanh taken as 2σ(2x) − 1, which
 module's own parameters, so checkpoints are unchanged;
 ``tests/test_gru_scan.py`` checks outputs and gradients against ``nn.GRU``. Off the CPU the encoder
 keeps ``nn.GRU`` (cuDNN's fused GRU on CUDA), which this scan does not beat.
-
-On the CPU, float32 inputs take the same scan compiled (:mod:`predzoo.model.gru_kernel`, which makes
-a training step 5–12 % faster) wherever it builds; this eager one serves everywhere else, and is the
-reference the compiled one is tested against.
 """
 
 from __future__ import annotations
@@ -30,8 +26,6 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
-
-from predzoo.model.gru_kernel import compiled_scan
 
 
 def gru_last_state(x: Tensor, batch_sizes: list[int], gru: nn.GRU) -> Tensor:
@@ -44,21 +38,11 @@ def gru_last_state(x: Tensor, batch_sizes: list[int], gru: nn.GRU) -> Tensor:
     """
     weights = (gru.weight_ih_l0, gru.bias_ih_l0, gru.weight_hh_l0, gru.bias_hh_l0)
     grad = torch.is_grad_enabled() and any(t.requires_grad for t in (x, *weights))
-    kernel = compiled_scan() if _compilable(x, weights) else None
-    if kernel is not None:
-        if grad:
-            return _CompiledScan.apply(kernel, x, batch_sizes, *weights)
-        with torch.no_grad():
-            return kernel.scan_forward(x, batch_sizes, *weights, False)[0]
     if grad:
         return _GRUScan.apply(x, batch_sizes, *weights)
     with torch.no_grad():
         return _scan(x, batch_sizes, *weights)
 
-
-def _compilable(x: Tensor, weights: tuple[Tensor, ...]) -> bool:
-    """Whether the compiled scan takes these tensors: float32 on the CPU, the only kind it is built for."""
-    return all(t.device.type == "cpu" and t.dtype == torch.float32 for t in (x, *weights))
 
 
 def _scan(
@@ -158,33 +142,6 @@ class _GRUScan(torch.autograd.Function):
             torch.addmm(gz[:m], d_gh[:m], w_hh, out=dh[:m])
         return d_x, None, d_w_ih, d_b_ih, d_w_hh, d_b_hh
 
-
-class _CompiledScan(torch.autograd.Function):
-    """:class:`_GRUScan`'s forward and backward, each one call into the compiled scan."""
-
-    @staticmethod
-    def forward(  # type: ignore[override]
-        ctx: Any,
-        kernel: Any,
-        x: Tensor,
-        batch_sizes: list[int],
-        w_ih: Tensor,
-        b_ih: Tensor,
-        w_hh: Tensor,
-        b_hh: Tensor,
-    ) -> Tensor:
-        states, rz, d_gate, d_tanh = kernel.scan_forward(x, batch_sizes, w_ih, b_ih, w_hh, b_hh, True)
-        ctx.save_for_backward(x, w_ih, w_hh, states, rz, d_gate, d_tanh)
-        ctx.kernel, ctx.batch_sizes = kernel, batch_sizes
-        return states.index_select(0, _last_rows(batch_sizes, x.device))
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx: Any, grad_h: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
-        x, w_ih, w_hh, *kept = ctx.saved_tensors
-        need_x = ctx.needs_input_grad[1]
-        d_x, *d_weights = ctx.kernel.scan_backward(grad_h, x, ctx.batch_sizes, w_ih, w_hh, *kept, need_x)
-        return None, d_x if need_x else None, None, *d_weights
 
 
 def _tanh_(x: Tensor) -> Tensor:

@@ -3,7 +3,7 @@
 # so that a sweep spanning several sittings keeps its finished runs in git. With --unfinished, the runs
 # still training also keep best.pt and last.pt, so the next sitting continues them where they were
 # (for the last copy of a sitting, once the sweep is stopped).
-#   bash docs/leaderboard/sync.sh /work/lb-converged [--unfinished]
+#   bash results/leaderboard/sync.sh /work/lb-converged [--unfinished]
 set -euo pipefail
 src=${1:?usage: sync.sh LEADERBOARD_OUT [--unfinished]}
 unfinished=${2:-}
