@@ -10,9 +10,9 @@ import resource
 import time
 
 import pytest
+from predzoo_plugins.datasets.nuscenes.adapter import NuScenesAdapter, SkipSample
 
 from predzoo.data.cache import prepare
-from predzoo.data.nuscenes_adapter import NuScenesAdapter, SkipSample
 
 
 @pytest.fixture(scope="module")
@@ -52,13 +52,13 @@ def test_build_per_sample(benchmark, loaded):
 
 def test_prepare_bytes_and_memory(benchmark, loaded, bench_dataroot, tmp_path):
     adapter, tokens, _, _ = loaded
-    root, version, split = bench_dataroot
+    _, _, split = bench_dataroot
     out = tmp_path / "cache"
 
     def run():
         for p in out.glob("*"):
             p.unlink()
-        return prepare(root, version, split, out, workers=2, limit=len(tokens), adapter=adapter)
+        return prepare(adapter, split, out, workers=2, limit=len(tokens))
 
     summary = benchmark.pedantic(run, rounds=1, iterations=1)
     peak_parent = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

@@ -97,7 +97,7 @@ _MISSING = object()
 
 def instrument(model: Any, timers: Timers) -> None:
     """Wrap the model's components (whatever of them this checkout has) with ``timers``."""
-    import predzoo.model.decoding as decoding
+    import predzoo.model.sampling_decoder as decoding
 
     dec = model.decoder
     plugin = sys.modules[type(dec).__module__]
@@ -279,7 +279,6 @@ def _route_attention(side: str) -> Iterator[None]:
         yield
     finally:
         AttentionPool.along_paths = fast  # type: ignore[method-assign]
-
 
 
 def main(argv: list[str] | None = None) -> None:

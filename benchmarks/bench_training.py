@@ -15,13 +15,15 @@ import time
 import pytest
 
 from predzoo.checkpoints import build_model
+from predzoo.data.adapter import DEFAULT_DATASET
 from predzoo.data.cache import prepare
 from predzoo.data.dataset import CacheDataset, make_loader
 from predzoo.evaluation.baselines import constant_velocity
 from predzoo.evaluation.evaluate import predictions
 from predzoo.evaluation.maps import EvalMaps
 from predzoo.evaluation.metrics import MetricAccumulator
-from predzoo.training.config import RunConfig
+from predzoo.registry import open_dataset
+from predzoo.run_config import RunConfig
 from predzoo.training.trainer import train
 
 RUN = RunConfig(pretrain_epochs=1, finetune_epochs=4, batch_size=32, train_limit=2048, val_limit=256)
@@ -37,8 +39,8 @@ def caches(bench_dataroot, tmp_path_factory):
     root, version, split = bench_dataroot
     out = tmp_path_factory.mktemp("bench-cache")
     val_split = "mini_val" if split == "mini_train" else "train_val"
-    prepare(root, version, split, out / "train", limit=RUN.train_limit)
-    prepare(root, version, val_split, out / "val", limit=RUN.val_limit)
+    prepare(open_dataset(DEFAULT_DATASET, root, version=version), split, out / "train", limit=RUN.train_limit)
+    prepare(open_dataset(DEFAULT_DATASET, root, version=version), val_split, out / "val", limit=RUN.val_limit)
     return out / "train", out / "val", root
 
 

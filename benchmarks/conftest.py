@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from predzoo.data.fixture import VERSION, write_fixture
+from predzoo.synth.fixture import VERSION, write_fixture
 
 
 @pytest.fixture(scope="session")

@@ -1,7 +1,7 @@
 """What early stopping (``--patience P``) would have done to a finished leaderboard sweep (issue 11).
 
 Replays each run's ``log.jsonl`` (validation minADE_10 and seconds per epoch) through the trainer's own
-rule, :meth:`predzoo.training.config.RunConfig.patience_exhausted`, and reports, per patience, the share
+rule, :meth:`predzoo.run_config.RunConfig.patience_exhausted`, and reports, per patience, the share
 of training and validation time it would have saved and how much worse the selected checkpoint's
 validation minADE_10 would have been than the one the full budget selected. No training is run::
 
@@ -17,7 +17,7 @@ from collections import defaultdict
 from pathlib import Path
 
 from predzoo.leaderboard.worker import read_json
-from predzoo.training.config import RunConfig
+from predzoo.run_config import RunConfig
 
 
 def replay(log: list[dict], run: RunConfig) -> tuple[int, float]:

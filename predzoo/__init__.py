@@ -14,7 +14,7 @@ __version__ = "0.1.0"
 
 #: public name → module that defines it
 _EXPORTS = {
-    "SceneConfig": "predzoo.config",
+    "SceneConfig": "predzoo.scene_config",
     "SceneSample": "predzoo.schema",
     "DatasetAdapter": "predzoo.data.adapter",
     "hookimpl": "predzoo.hookspecs",
@@ -22,7 +22,7 @@ _EXPORTS = {
     "EncoderDims": "predzoo.model",
     "EncoderOutput": "predzoo.model",
     "GraphLayer": "predzoo.model",
-    "NoConfig": "predzoo.model",
+    "NoConfig": "predzoo.options",
     "Prediction": "predzoo.model",
     "Predictor": "predzoo.model",
     "Targets": "predzoo.model",

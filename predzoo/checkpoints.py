@@ -1,7 +1,7 @@
 """Checkpoints: the one place that writes, reads and rebuilds a run's model, for training and evaluation.
 
 A checkpoint is a dict saved with ``torch.save``: the model's and optimiser's state, the epoch, the best
-validation metric so far, the history, and the run's :class:`~predzoo.training.config.RunConfig` as a
+validation metric so far, the history, and the run's :class:`~predzoo.run_config.RunConfig` as a
 dict, from which :func:`build_model` rebuilds the same architecture (through the registry) before the
 weights are loaded.
 """
@@ -18,10 +18,10 @@ import torch
 
 from predzoo.data.batch import NODE_YAW
 from predzoo.errors import PredzooError
-from predzoo.model.decoding import SamplingConfig
 from predzoo.model.predictor import Predictor
+from predzoo.model.sampling_decoder import SamplingConfig
 from predzoo.registry import build_predictor, get_decoder_cls, load_presets
-from predzoo.training.config import RunConfig
+from predzoo.run_config import RunConfig
 
 #: file names inside a run folder: every epoch, and the best on the validation metric.
 LAST, BEST = "last.pt", "best.pt"

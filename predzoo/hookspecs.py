@@ -92,7 +92,7 @@ def predzoo_register_datasets() -> list[type[DatasetAdapter]]:
 
 
 @hookspec
-def predzoo_leaderboard_rows() -> list[LeaderboardRow] | None:
+def predzoo_register_leaderboard_rows() -> list[LeaderboardRow] | None:
     """Called once per plugin manager, when the leaderboard's tables are first assembled (after those of
     ``registry.toml``), to collect rows that plugins add.
 
@@ -103,7 +103,7 @@ def predzoo_leaderboard_rows() -> list[LeaderboardRow] | None:
     Example::
 
         @hookimpl
-        def predzoo_leaderboard_rows():
+        def predzoo_register_leaderboard_rows():
             return [LeaderboardRow(table="decoder_ablation", encoder="gat2", decoder="constvel",
                                    label="Constant velocity")]
     """

@@ -1,5 +1,5 @@
 """Leaderboard tables and their rows: what ``registry.toml``'s ``[leaderboard]`` section and the plugins'
-``predzoo_leaderboard_rows`` hook both describe.
+``predzoo_register_leaderboard_rows`` hook both describe.
 
 These are plain values exchanged through a hook, so they live below the hook specs and the registry that
 produce and consume them, and import nothing of predzoo.

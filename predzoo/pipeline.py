@@ -1,5 +1,5 @@
 """The steps ``predzoo run`` and the leaderboard share: find or make the data, prepare caches, train,
-evaluate. Each step is cached on disk, so a rerun only does what is missing.
+score the finished run. Each step is cached on disk, so a rerun only does what is missing.
 
 Where things go: ``$PREDZOO_HOME`` (default ``./data``) holds SUMO-town dataroots and caches; a run's
 outputs go under ``--out`` (default ``./runs``).
@@ -8,18 +8,25 @@ outputs go under ``--out`` (default ``./runs``).
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from predzoo.config import SceneConfig
-from predzoo.data.cache import NUSCENES, default_scene, open_adapter, prepare, read_manifest
+import torch
+
+from predzoo.data.adapter import DEFAULT_DATASET, DatasetAdapter
+from predzoo.data.cache import prepare, read_manifest
+from predzoo.registry import get_dataset_cls, open_dataset
+from predzoo.scene_config import SceneConfig
 
 SUMO_VERSION = "v1.0-trainval"
 #: the splits a run uses: train on ``train``, select on ``train_val``, report on ``val``
 TRAIN_SPLIT, SELECT_SPLIT, TEST_SPLIT = "train", "train_val", "val"
+#: sample plots a scored run gets (the first batch's first targets)
+PLOTS = 4
 
 
 def data_home() -> Path:
@@ -28,48 +35,44 @@ def data_home() -> Path:
 
 @dataclass(frozen=True)
 class DataSource:
-    """A dataroot, its table version, its split names and its dataset (``nuscenes`` or a plugin's name)."""
+    """A dataroot, its table version, its split names and its dataset (a dataset plugin's name)."""
 
     dataroot: Path
     version: str
     train: str = TRAIN_SPLIT
     select: str = SELECT_SPLIT
     test: str = TEST_SPLIT
-    dataset: str = NUSCENES
+    dataset: str = DEFAULT_DATASET
 
     @property
     def key(self) -> str:
         text = f"{self.dataroot.resolve()}|{self.version}"
-        if self.dataset != NUSCENES:
-            text += f"|{self.dataset}"
+        tag = get_dataset_cls(self.dataset).key_tag()
+        if tag is not None:
+            text += f"|{tag}"
         return hashlib.sha256(text.encode()).hexdigest()[:10]
 
-    def adapter(self, config: SceneConfig | None = None) -> Any:
-        """The dataset plugin's adapter on this dataroot (None for nuScenes, read by the devkit)."""
-        if self.dataset == NUSCENES:
-            return None
-        return open_adapter(self.dataroot, self.version, config or default_scene(self.dataset), self.dataset)
+    def scene(self) -> SceneConfig:
+        """The dataset's own scene config (frequency, history, horizon), which its caches are built with."""
+        return get_dataset_cls(self.dataset).default_scene()
+
+    def adapter(self, config: SceneConfig | None = None) -> DatasetAdapter:
+        """The dataset plugin's adapter on this dataroot."""
+        return open_dataset(self.dataset, self.dataroot, version=self.version, scene=config or self.scene())
 
 
 def sumo_town(
     preset: str = "quick",
     seed: int = 0,
     progress: Callable[[str, float], None] | None = None,
-    dataset: str = NUSCENES,
+    dataset: str = DEFAULT_DATASET,
 ) -> DataSource:
-    """The SUMO-town dataroot of ``preset`` in ``dataset``'s format (simulated on first use, then reused):
-    nuScenes' by default, or a dataset plugin's writer (``av2``)."""
-    if dataset == NUSCENES:
-        from predzoo.data.sumo_town import synthesize
-
-        root = synthesize(
-            data_home() / f"sumo-town-{preset}-seed{seed}", preset=preset, seed=seed, progress=progress
-        )
-        return DataSource(Path(root), SUMO_VERSION)
-    from predzoo.registry import get_dataset_cls
-
-    out = data_home() / f"sumo-town-{preset}-seed{seed}-{dataset}"
-    root = get_dataset_cls(dataset).synthesize_sumo_town(out, preset, seed, progress)
+    """The SUMO-town dataroot of ``preset`` in ``dataset``'s format (simulated on first use, then reused),
+    written by the dataset plugin's own writer."""
+    cls = get_dataset_cls(dataset)
+    tag = cls.key_tag()
+    out = data_home() / (f"sumo-town-{preset}-seed{seed}" + (f"-{tag}" if tag else ""))
+    root = cls.synthesize_sumo_town(out, preset, seed, progress)
     return DataSource(Path(root), SUMO_VERSION, dataset=dataset)
 
 
@@ -77,7 +80,7 @@ def cache_dir(source: DataSource, split: str, config: SceneConfig) -> Path:
     return data_home() / "cache" / f"{source.dataroot.name}-{source.key}" / f"{split}-{config.digest()}"
 
 
-def prepared(
+def ensure_cache(
     source: DataSource,
     split: str,
     config: SceneConfig | None = None,
@@ -85,18 +88,70 @@ def prepared(
     progress: Callable[[int, int], None] | None = None,
 ) -> Path:
     """The cache folder of ``split``, prepared (or finished) if needed, with the dataset's scene config."""
-    config = config or default_scene(source.dataset)
+    config = config or source.scene()
     out = cache_dir(source, split, config)
     manifest = read_manifest(out) if out.exists() else None
     if not (manifest and manifest.get("complete")):
-        prepare(
-            source.dataroot,
-            source.version,
-            split,
-            out,
-            config=config,
-            workers=workers,
-            progress=progress,
-            dataset=source.dataset,
-        )
+        prepare(source.adapter(config), split, out, workers=workers, progress=progress, release=True)
     return out
+
+
+def scoring_maps(source: DataSource, config: SceneConfig) -> tuple[DatasetAdapter, Any]:
+    """The adapter that scores ``source``'s caches (its benchmark metrics) and its off-road/lane maps."""
+    adapter = source.adapter(config)
+    return adapter, adapter.eval_maps()
+
+
+def score_run(
+    run_dir: Path,
+    test_cache: Path,
+    source: DataSource,
+    device: str | torch.device = "cpu",
+    progress: Callable[[int, int], None] | None = None,
+    batch_size: int = 32,
+) -> tuple[dict[str, float], dict[str, float]]:
+    """Metrics of the run's best checkpoint and of the constant-velocity baseline on ``test_cache``.
+
+    Writes ``metrics.json`` (both, plus provenance), ``per_target.npz``
+    (:func:`~predzoo.evaluation.per_target.save_per_target`) and ``plots/*.png`` into ``run_dir``.
+    """
+    from predzoo.checkpoints import load_model
+    from predzoo.data.dataset import CacheDataset
+    from predzoo.evaluation.per_target import PER_TARGET, save_per_target
+    from predzoo.evaluation.scoring import score
+    from predzoo.plots import plot_first_samples
+
+    model, ckpt = load_model(run_dir)
+    model.to(device)
+    dataset = CacheDataset(test_cache)
+    adapter, maps = scoring_maps(source, dataset.config)
+    plots = run_dir / "plots"
+    scores = score(
+        model,
+        dataset,
+        ckpt["run"]["seed"],
+        adapter=adapter,
+        maps=maps,
+        device=device,
+        batch_size=batch_size,
+        progress=progress,
+        on_first_batch=lambda batch, pred: plot_first_samples(batch, pred, plots, model.decoder.name, PLOTS),
+    )
+    metrics, baseline = scores.metrics, scores.baseline
+    save_per_target(run_dir / PER_TARGET, scores.accumulator.tokens, scores.accumulator.per_sample())
+    (run_dir / "metrics.json").write_text(
+        json.dumps(
+            {
+                "metrics": metrics,
+                "constant_velocity": baseline,
+                "best_epoch": ckpt["best_epoch"],
+                "run": ckpt["run"],
+                "model": ckpt["model_description"],
+                "test_split": source.test,
+                "dataroot": str(source.dataroot),
+                "samples": len(dataset),
+            },
+            indent=1,
+        )
+    )
+    return metrics, baseline

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import pytest
+from predzoo_plugins.datasets.nuscenes.adapter import NuScenesAdapter
 
-from predzoo.data.fixture import VERSION, write_fixture
-from predzoo.data.nuscenes_adapter import NuScenesAdapter
+from predzoo.synth.fixture import VERSION, write_fixture
 
 
 @pytest.fixture(scope="session")

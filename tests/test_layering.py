@@ -1,9 +1,16 @@
-"""The import graph of predzoo has no cycles, and the model never looks components up by name."""
+"""The house's floors: predzoo's packages import only from their own floor or below, the import graph has
+no cycles, the model never looks components up by name, the core names no dataset, and the CLI answers
+``--version`` and ``--help`` without importing torch."""
 
 from __future__ import annotations
 
 import ast
+import json
+import subprocess
+import sys
 from pathlib import Path
+
+import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "predzoo"
 
@@ -86,3 +93,125 @@ def test_model_and_hook_specs_sit_below_the_registry() -> None:
     for name, deps in graph.items():
         if name.startswith("predzoo.model") or name in ("predzoo.hookspecs", "predzoo.leaderboard_rows"):
             assert not {d for d in deps if d.startswith("predzoo.registry")}, name
+
+
+#: predzoo's floors, lowest first: a module imports only from its own floor or below. Plain values and
+#: checks sit at the bottom; reading data below the model that consumes it; the registry above the
+#: model it builds; makers of data, scoring, plots, checkpoints, training, the steps of a run, the
+#: leaderboard and the CLI above that, in this order.
+FLOORS: tuple[tuple[str, ...], ...] = (
+    (
+        "predzoo",
+        "predzoo.errors",
+        "predzoo.geometry",
+        "predzoo.schema",
+        "predzoo.scene_config",
+        "predzoo.options",
+        "predzoo.seeding",
+        "predzoo.machine",
+        "predzoo.leaderboard_rows",
+        "predzoo.hookspecs",
+        "predzoo.run_config",
+    ),
+    ("predzoo.data",),
+    ("predzoo.model", "predzoo.testing"),
+    ("predzoo.registry",),
+    ("predzoo.synth",),
+    ("predzoo.evaluation",),
+    ("predzoo.plots",),
+    ("predzoo.checkpoints",),
+    ("predzoo.training",),
+    ("predzoo.pipeline",),
+    ("predzoo.leaderboard",),
+    ("predzoo.commands", "predzoo.cli", "predzoo.__main__"),
+)
+
+
+def _floor(module: str) -> int:
+    """The floor of a module: that of the longest package prefix named in :data:`FLOORS`."""
+    best, level = "", -1
+    for i, names in enumerate(FLOORS):
+        for name in names:
+            if (module == name or module.startswith(name + ".")) and len(name) > len(best):
+                best, level = name, i
+    assert level >= 0, f"{module} sits on no floor: add it to FLOORS"
+    return level
+
+
+def upward_imports(graph: dict[str, set[str]]) -> list[str]:
+    return sorted(
+        f"{name} -> {dep}" for name, deps in graph.items() for dep in deps if _floor(dep) > _floor(name)
+    )
+
+
+def test_the_floor_check_sees_an_arrow_that_runs_up() -> None:
+    assert upward_imports({"predzoo.data.cache": {"predzoo.registry.components"}}) == [
+        "predzoo.data.cache -> predzoo.registry.components"
+    ]
+    assert upward_imports({"predzoo.registry.components": {"predzoo.data.adapter"}}) == []
+
+
+def test_every_import_runs_down_the_floors() -> None:
+    assert upward_imports(_graph()) == []
+
+
+def dataset_branches(tree: ast.AST, names: set[str]) -> list[int]:
+    """Lines that compare something with a dataset's name (a literal, or a constant named like one)."""
+
+    def names_a_dataset(node: ast.AST) -> bool:
+        if isinstance(node, ast.Constant) and isinstance(node.value, str):
+            return node.value in names
+        ident = (
+            node.id if isinstance(node, ast.Name) else node.attr if isinstance(node, ast.Attribute) else ""
+        )
+        return ident.lower() in names or ident in {"DEFAULT_DATASET"}
+
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Compare) and any(
+            isinstance(op, (ast.Eq, ast.NotEq, ast.In, ast.NotIn)) for op in node.ops
+        ):
+            if any(names_a_dataset(side) for side in (node.left, *node.comparators)):
+                found.append(node.lineno)
+        elif isinstance(node, ast.match_case) and names_a_dataset(
+            getattr(node.pattern, "value", node.pattern)
+        ):
+            found.append(node.pattern.lineno)
+    return found
+
+
+def test_the_branch_finder_sees_a_dataset_branch() -> None:
+    code = 'if dataset == "nuscenes":\n    pass\nif DEFAULT_DATASET != d:\n    pass\nx = "av2"\n'
+    assert dataset_branches(ast.parse(code), {"nuscenes", "av2"}) == [1, 3]
+
+
+def test_the_core_names_no_dataset_in_a_branch() -> None:
+    """Every dataset is a plugin: the core reaches one only through the adapter's hooks."""
+    from predzoo.registry import list_datasets
+
+    names = {*list_datasets(), "nuscenes", "av2"}
+    found = [
+        f"{path.relative_to(PACKAGE.parent)}:{line}"
+        for path in sorted(PACKAGE.rglob("*.py"))
+        for line in dataset_branches(ast.parse(path.read_text()), names)
+    ]
+    assert found == []
+
+
+@pytest.mark.parametrize(
+    "argv", [["--version"], ["--help"], *([c, "--help"] for c in ("run", "train", "data", "leaderboard"))]
+)
+def test_the_cli_answers_without_importing_torch(argv: list[str]) -> None:
+    """What a CLI start costs is what it imports: ``--version`` and every ``--help`` stay off torch."""
+    code = (
+        "import json, sys\n"
+        "from predzoo.cli import main\n"
+        "try:\n"
+        f"    main({argv!r})\n"
+        "except SystemExit:\n"
+        "    pass\n"
+        "heavy = sorted(m for m in ('torch', 'torch_geometric', 'nuscenes', 'matplotlib', 'scipy') if m in sys.modules)\n"
+        "print(json.dumps(heavy), file=sys.stderr)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert json.loads(done.stderr.strip().splitlines()[-1]) == []

@@ -10,7 +10,7 @@ from matplotlib.figure import Figure
 
 from predzoo.data.batch import collate
 from predzoo.model.types import Prediction
-from predzoo.reports.plots import plot_metrics_bars, plot_sample
+from predzoo.plots import plot_metrics_bars, plot_sample
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

@@ -15,8 +15,8 @@ import torch
 from torch import Tensor
 
 from predzoo import EncoderDims, EncoderOutput, Prediction, Targets, hookimpl
-from predzoo.model.decoding import SamplingConfig, SamplingDecoder, latent_samples
 from predzoo.model.layers import AttentionPool, ConcatMLP, masked_log_softmax, sample_categorical
+from predzoo.model.sampling_decoder import SamplingConfig, SamplingDecoder, latent_samples
 
 
 @dataclass(frozen=True)

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 import torch
 
 from predzoo import EncoderDims, EncoderOutput, Prediction, Targets, hookimpl
-from predzoo.model.decoding import SamplingConfig, SamplingDecoder, latent_samples
 from predzoo.model.layers import AttentionPool, ConcatMLP
+from predzoo.model.sampling_decoder import SamplingConfig, SamplingDecoder, latent_samples
 
 
 @dataclass(frozen=True)

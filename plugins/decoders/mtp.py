@@ -15,8 +15,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from predzoo import Decoder, EncoderDims, EncoderOutput, Prediction, Targets, hookimpl
-from predzoo.model.decoding import winner_takes_all
 from predzoo.model.layers import AttentionPool, ConcatLinear
+from predzoo.model.sampling_decoder import winner_takes_all
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@ gives K = 10 modes.
 Pre-training (``Predictor.set_stage("pretrain")``) passes the targets to ``forward``, which then decodes
 along the ground-truth traversal instead of sampled ones (rows without one fall back to sampling).
 Loss: winner-takes-all ADE on the modes + ``bc_weight`` × behaviour cloning (paper eq. 6).
-At evaluation, ``lane_filter_dist`` (off by default; :mod:`predzoo.model.decoding`) can leave the samples
+At evaluation, ``lane_filter_dist`` (off by default; :mod:`predzoo.model.sampling_decoder`) can leave the samples
 that stray from every lane out of the K-means.
 """
 
@@ -21,7 +21,6 @@ import torch
 from torch import Tensor
 
 from predzoo import EncoderDims, EncoderOutput, Prediction, Targets, hookimpl
-from predzoo.model.decoding import SamplingConfig, SamplingDecoder, latent_samples
 from predzoo.model.layers import AttentionPool, ConcatMLP, sinusoidal_positions, unique_rows
 from predzoo.model.policy import (
     PolicyHeader,
@@ -29,6 +28,7 @@ from predzoo.model.policy import (
     ground_truth_traversals,
     sample_traversals,
 )
+from predzoo.model.sampling_decoder import SamplingConfig, SamplingDecoder, latent_samples
 
 
 @dataclass(frozen=True)

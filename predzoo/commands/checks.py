@@ -31,16 +31,16 @@ def check_budget(name: str) -> str:
 
 
 def check_sumo_preset(name: str) -> str:
-    from predzoo.data.sumo_town.presets import PRESETS
+    from predzoo.synth.sumo_town.presets import PRESETS
 
     return check_choice("SUMO-town preset", name, PRESETS)
 
 
 def check_dataset(name: str) -> str:
-    """``nuscenes`` (the devkit's format, SUMO-town's too) or a registered dataset plugin (``av2``)."""
+    """A registered dataset plugin (``nuscenes``, SUMO-town's format too; ``av2``; a third party's)."""
     from predzoo.registry import list_datasets
 
-    return check_choice("dataset", name, {"nuscenes", *list_datasets()})
+    return check_choice("dataset", name, list_datasets())
 
 
 def check_dataroot_folder(dataroot: Path | None) -> None:
@@ -67,11 +67,7 @@ def check_cache_dataset(flag: str | None, cache: Path) -> str:
 
 
 def check_split(dataset: str, split: str) -> str:
-    """A split the dataset's adapter knows (the prediction-challenge splits for nuScenes)."""
-    if dataset == "nuscenes":
-        from predzoo.data.nuscenes_adapter import SPLITS
-
-        return check_choice("nuScenes split", split, SPLITS)
+    """A split the dataset's adapter knows (its ``splits``: the prediction-challenge splits for nuScenes)."""
     from predzoo.registry import get_dataset_cls
 
     return check_choice(f"{dataset} split", split, get_dataset_cls(dataset).splits)
@@ -129,17 +125,17 @@ def check_training_args(args: argparse.Namespace) -> None:
         check_at_least(f"--{flag.replace('_', '-')}", getattr(args, flag, None), least=0)
     recipe = getattr(args, "recipe", None)
     if recipe is not None:
-        from predzoo.training.config import RECIPES
+        from predzoo.run_config import RECIPES
 
         check_choice("recipe", recipe, RECIPES)
     optimizer = getattr(args, "optimizer", None)
     if optimizer is not None:
-        from predzoo.training.config import OPTIMIZERS
+        from predzoo.run_config import OPTIMIZERS
 
         check_choice("optimizer", optimizer, OPTIMIZERS)
     schedule = getattr(args, "lr_schedule", None)
     if schedule is not None:
-        from predzoo.training.config import LR_SCHEDULES
+        from predzoo.run_config import LR_SCHEDULES
 
         check_choice("lr schedule", schedule, LR_SCHEDULES)
 

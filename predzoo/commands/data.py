@@ -17,8 +17,9 @@ from rich.progress import (
 )
 from rich.table import Table
 
-from predzoo.config import SceneConfig
+from predzoo.data.adapter import DEFAULT_DATASET
 from predzoo.errors import PredzooError
+from predzoo.scene_config import SceneConfig
 
 console = Console()
 
@@ -31,9 +32,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     prep = dsub.add_parser("prepare", help="build the sample cache of one split (one pass, resumable)")
     prep.add_argument("--dataroot", required=True, type=Path, help="the dataset's dataroot")
     prep.add_argument(
-        "--dataset", default="nuscenes", help="nuscenes (default, SUMO-town too) or a dataset plugin: av2"
+        "--dataset",
+        default=DEFAULT_DATASET,
+        help=f"a dataset plugin (default {DEFAULT_DATASET}, SUMO-town's too; av2, …)",
     )
-    prep.add_argument("--version", default="v1.0-trainval", help="nuScenes table folder under the dataroot")
+    prep.add_argument(
+        "--version",
+        default="v1.0-trainval",
+        help="the table folder under the dataroot, for formats with one (nuScenes)",
+    )
     prep.add_argument(
         "--split", required=True, help="nuScenes: a prediction-challenge split; av2: train, train_val, val"
     )
@@ -51,7 +58,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     synth = dsub.add_parser("synth", help="simulate the SUMO-town default dataset (nuScenes or AV2 format)")
     synth.add_argument("--out", required=True, type=Path)
     synth.add_argument(
-        "--format", default="nuscenes", help="nuscenes (default) or a dataset plugin that writes it: av2"
+        "--format",
+        default=DEFAULT_DATASET,
+        help=f"a dataset plugin that writes it (default {DEFAULT_DATASET}; av2)",
     )
     synth.add_argument("--preset", default="quick", help="quick (first run, CI) or full")
     synth.add_argument("--seed", type=int, default=0)
@@ -84,26 +93,26 @@ def synth_progress(bar: Progress, task: int):
 
 def run_prepare(args: argparse.Namespace) -> int:
     from predzoo.commands.checks import check_dataset, check_split
-    from predzoo.data.cache import default_scene, prepare
+    from predzoo.data.cache import prepare
+    from predzoo.registry import get_dataset_cls, open_dataset
 
     check_dataset(args.dataset)
     check_split(args.dataset, args.split)
-    config = default_scene(args.dataset)
+    config = get_dataset_cls(args.dataset).default_scene()
     if args.config:
         config = SceneConfig.from_dict({**config.to_dict(), **json.loads(args.config.read_text())})
     with progress_bar() as bar:
         task = bar.add_task(f"prepare {args.split}", total=None)
+        adapter = open_dataset(args.dataset, args.dataroot, version=args.version, scene=config)
         summary = prepare(
-            args.dataroot,
-            args.version,
+            adapter,
             args.split,
             args.out,
-            config=config,
             workers=args.workers,
             shard_size=args.shard_size,
             limit=args.limit,
             progress=lambda done, total: bar.update(task, completed=done, total=total),
-            dataset=args.dataset,
+            release=True,
         )
     table = Table(title=f"cache {summary.out}", show_header=False)
     table.add_row("samples written", f"{summary.written:,}")
@@ -144,7 +153,7 @@ def describe_notes(notes: dict[str, int]) -> list[tuple[str, str]]:
 
 
 def run_fixture(args: argparse.Namespace) -> int:
-    from predzoo.data.fixture import write_fixture
+    from predzoo.synth.fixture import write_fixture
 
     path = write_fixture(args.out)
     console.print(f"fixture dataroot written: {path}")
@@ -153,7 +162,7 @@ def run_fixture(args: argparse.Namespace) -> int:
 
 def run_synth(args: argparse.Namespace) -> int:
     from predzoo.commands.checks import check_dataset
-    from predzoo.data.sumo_town import check_preset, synthesize
+    from predzoo.synth.sumo_town import check_preset
 
     check_dataset(args.format)
     try:
@@ -163,11 +172,8 @@ def run_synth(args: argparse.Namespace) -> int:
     with progress_bar() as bar:
         task = bar.add_task(f"SUMO-town {args.preset}", total=100)
         report = synth_progress(bar, task)
-        if args.format == "nuscenes":
-            root = synthesize(args.out, preset=args.preset, seed=args.seed, progress=report)
-        else:
-            from predzoo.registry import get_dataset_cls
+        from predzoo.registry import get_dataset_cls
 
-            root = get_dataset_cls(args.format).synthesize_sumo_town(args.out, args.preset, args.seed, report)
+        root = get_dataset_cls(args.format).synthesize_sumo_town(args.out, args.preset, args.seed, report)
     console.print(f"SUMO-town dataroot ({args.format} format): {root}")
     return 0

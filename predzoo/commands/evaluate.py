@@ -101,11 +101,11 @@ def evaluate_command(args: argparse.Namespace) -> int:
     """Score the run on the cache by the code path of ``predzoo run`` (predzoo's metrics, and with
     ``--dataroot`` the maps' and the dataset's own benchmark metrics); writes nothing into the run."""
     from predzoo.checkpoints import load_model
-    from predzoo.data.cache import NUSCENES
+    from predzoo.data.cache import read_manifest
     from predzoo.data.dataset import CacheDataset
     from predzoo.evaluation.metrics import format_table
-    from predzoo.evaluation.report import score, scoring
-    from predzoo.pipeline import DataSource
+    from predzoo.evaluation.scoring import score
+    from predzoo.pipeline import DataSource, scoring_maps
 
     name = check_cache_dataset(args.dataset, args.cache)
     check_dataroot_folder(args.dataroot)
@@ -113,10 +113,12 @@ def evaluate_command(args: argparse.Namespace) -> int:
     dataset = CacheDataset(args.cache)
     adapter, maps = None, None
     if args.dataroot is not None:
-        adapter, maps = scoring(DataSource(args.dataroot, "", dataset=name), dataset.config)
-    elif name != NUSCENES:
+        version = str((read_manifest(Path(args.cache)) or {}).get("key", {}).get("version", ""))
+        adapter, maps = scoring_maps(DataSource(args.dataroot, version, dataset=name), dataset.config)
+    else:
         err_console.print(
-            f"no --dataroot: predzoo's metrics only ({name}'s maps and benchmark metrics come from its dataroot)",
+            f"no --dataroot: predzoo's metrics only (the off-road rate and {name}'s own benchmark metrics"
+            " come from its dataroot)",
             soft_wrap=True,
             highlight=False,
         )
@@ -151,10 +153,10 @@ def _advancing(pairs: Iterable[Any], bar: Any, task: Any) -> Iterator[Any]:
 def submit_command(args: argparse.Namespace) -> int:
     """Write the cache's dataset's challenge submission; its format and ``--out``'s suffix are checked
     before the model is loaded."""
-    from predzoo.evaluation.submission import submission_format
+    from predzoo.registry import get_dataset_cls
 
     name = check_cache_dataset(args.dataset, args.cache)
-    fmt = submission_format(name)
+    fmt = get_dataset_cls(name).submission_format()
     if args.out.suffix.lower() != fmt.suffix:
         got = f"'{args.out.suffix}'" if args.out.suffix else "no suffix"
         raise SubmissionError(
@@ -173,7 +175,7 @@ def submit_command(args: argparse.Namespace) -> int:
 def show_command(args: argparse.Namespace) -> int:
     from predzoo.data.batch import collate
     from predzoo.data.dataset import CacheDataset
-    from predzoo.reports.plots import plot_sample
+    from predzoo.plots import plot_sample
     from predzoo.seeding import EVAL_EPOCH, step_generator
 
     dataset = CacheDataset(args.cache)

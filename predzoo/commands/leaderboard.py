@@ -165,9 +165,9 @@ def _source(args: argparse.Namespace) -> tuple[Any, str | None]:
 
 def _commands(args: argparse.Namespace) -> list[str]:
     """This command line, and for ``--merge`` first those of the shards it joins (from their runs.json)."""
-    from predzoo.leaderboard.runner import RUNS_JSON, recorded
+    from predzoo.leaderboard.runner import RUNS_JSON, read_recorded
 
-    shards = [c for d in args.merge or [] for c in recorded(Path(d) / RUNS_JSON)["commands"]]
+    shards = [c for d in args.merge or [] for c in read_recorded(Path(d) / RUNS_JSON)["commands"]]
     mine = getattr(args, "command_line", None)
     return [*shards, *([mine] if mine else [])]
 
@@ -175,11 +175,11 @@ def _commands(args: argparse.Namespace) -> list[str]:
 def _machines(args: argparse.Namespace) -> list[str]:
     """Where the runs trained: the shards' machines for ``--merge`` (merging trains nothing), else this
     machine, or for Ray the cluster with this machine as its driver."""
-    from predzoo.leaderboard.runner import RUNS_JSON, recorded
+    from predzoo.leaderboard.runner import RUNS_JSON, read_recorded
     from predzoo.machine import describe
 
     if args.merge:
-        return [m for d in args.merge for m in recorded(Path(d) / RUNS_JSON)["machines"]]
+        return [m for d in args.merge for m in read_recorded(Path(d) / RUNS_JSON)["machines"]]
     if getattr(args, "executor", "process") == "ray":
         where = f"the Ray cluster at {args.ray_address}" if args.ray_address else "a local Ray cluster"
         return [f"{where}; driver: {describe()}"]
@@ -213,7 +213,7 @@ def leaderboard_command(args: argparse.Namespace) -> int:
         prepare_caches,
         write_report,
     )
-    from predzoo.leaderboard.runner import finished
+    from predzoo.leaderboard.runner import read_finished
     from predzoo.leaderboard.view import LeaderboardView
 
     if args.merge:
@@ -253,7 +253,7 @@ def leaderboard_command(args: argparse.Namespace) -> int:
                 else "other shard"
                 if run.key not in mine
                 else "finished"
-                if finished(run, args.out / "runs" / run.folder)
+                if read_finished(run, args.out / "runs" / run.folder)
                 else "to train"
             )
             console.print(f"{run.name:40s} {run.key}  {state}", highlight=False, soft_wrap=True)

@@ -20,9 +20,10 @@ from rich.table import Table
 
 from predzoo.commands.checks import check_dataroot_folder, check_model, check_training_args
 from predzoo.commands.data import progress_bar, synth_progress
+from predzoo.data.adapter import DEFAULT_DATASET
 from predzoo.errors import PredzooError
+from predzoo.run_config import RECIPES, RunConfig
 from predzoo.training.budgets import BUDGETS, RUN_DEFAULT, budget
-from predzoo.training.config import RECIPES, RunConfig
 
 #: wide enough for the metrics table when output goes to a file or a CI log
 console = Console(width=None if sys.stdout.isatty() else 160)
@@ -86,8 +87,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     run.add_argument(
         "--dataset",
-        default="nuscenes",
-        help="nuscenes (the devkit's format; SUMO-town's) or a dataset plugin: av2",
+        default=DEFAULT_DATASET,
+        help=f"a dataset plugin (default {DEFAULT_DATASET}, the devkit's format and SUMO-town's; av2, …)",
     )
     run.add_argument("--version", default="v1.0-trainval")
     run.add_argument(
@@ -211,7 +212,7 @@ def train_command(args: argparse.Namespace) -> int:
 
 def run_command(args: argparse.Namespace) -> int:
     from predzoo import pipeline
-    from predzoo.evaluation.report import evaluate_run, format_table
+    from predzoo.evaluation.metrics import format_table
     from predzoo.training.trainer import train
 
     check_training_args(args)
@@ -229,7 +230,7 @@ def run_command(args: argparse.Namespace) -> int:
         caches = {}
         for split in (source.train, source.select, source.test):
             task = bar.add_task(f"cache {split}", total=None)
-            caches[split] = pipeline.prepared(
+            caches[split] = pipeline.ensure_cache(
                 source,
                 split,
                 workers=args.workers,
@@ -257,7 +258,7 @@ def run_command(args: argparse.Namespace) -> int:
                 on_event=TrainingView(bar, f"{run.encoder}+{run.decoder} seed {run.seed}"),
             )
             task = bar.add_task(f"evaluate {source.test}", total=None)
-            metrics, baseline = evaluate_run(
+            metrics, baseline = pipeline.score_run(
                 run_dir,
                 caches[source.test],
                 source,
@@ -282,9 +283,7 @@ def run_command(args: argparse.Namespace) -> int:
 
 
 def dataset_table_metrics(dataset: str) -> tuple[str, ...] | None:
-    """The columns a dataset plugin's tables show (its ``table_metrics``); None for nuScenes."""
-    if dataset == "nuscenes":
-        return None
+    """The columns a dataset plugin's tables show (its ``table_metrics``; None: the default columns)."""
     from predzoo.registry import get_dataset_cls
 
     return get_dataset_cls(dataset).table_metrics

@@ -8,14 +8,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
-from predzoo.config import SceneConfig
 from predzoo.errors import SubmissionError
-from predzoo.model.base import Configurable, NoConfig
+from predzoo.options import Configurable, NoConfig
+from predzoo.scene_config import SceneConfig
 from predzoo.schema import SceneSample
 
 if TYPE_CHECKING:
     from predzoo.data.batch import Batch
     from predzoo.model.types import Prediction
+
+#: the dataset of a dataroot or cache that names none: nuScenes' format, the one SUMO-town is written in
+DEFAULT_DATASET = "nuscenes"
 
 #: writes ``(batch, agent-frame prediction)`` pairs of a cache with this scene config to a file; the count
 SubmissionWriter = Callable[[Path, "Iterable[tuple[Batch, Prediction]]", SceneConfig], int]
@@ -41,7 +44,12 @@ class DatasetAdapter(Configurable):
     ``predzoo data prepare`` calls (in forked workers, one token at a time). :meth:`default_scene` gives
     the dataset's own time base (frequency, history, horizon): the cache, the model's output length and
     the metrics follow it. :meth:`recognizes` lets predzoo pick an adapter for a dataroot;
-    :meth:`submission_format` is the benchmark's challenge file, for ``predzoo submit``.
+    :meth:`submission_format` is the benchmark's challenge file, for ``predzoo submit``;
+    :meth:`synthesize_sumo_town` writes SUMO-town in the dataset's format. Every command reaches a
+    dataset through these alone: predzoo's core names none.
+
+    Construction should be cheap (checks of the dataroot's layout): ``evaluate`` opens an adapter only
+    for its maps and benchmark metrics, so anything expensive is best loaded on first use.
     """
 
     Config: ClassVar[type] = NoConfig
@@ -50,10 +58,31 @@ class DatasetAdapter(Configurable):
     #: the metrics ``predzoo run`` prints for this dataset (None: the nuScenes leaderboard's columns).
     table_metrics: ClassVar[tuple[str, ...] | None] = None
 
-    def __init__(self, dataroot: str | Path, config: Any = None, scene: SceneConfig | None = None) -> None:
+    def __init__(
+        self, dataroot: str | Path, config: Any = None, scene: SceneConfig | None = None, version: str = ""
+    ) -> None:
         self.dataroot = Path(dataroot)
         self.config = self.make_config(config)
         self.scene = scene or self.default_scene()
+        #: the dataroot's table version where the format has one (nuScenes' ``v1.0-trainval``); it is
+        #: part of a cache's key either way
+        self.version = version
+
+    @classmethod
+    def open(
+        cls, dataroot: str | Path, *, version: str = "", scene: SceneConfig | None = None, config: Any = None
+    ) -> DatasetAdapter:
+        """The adapter on ``dataroot``: what the registry calls (``open_dataset``). A format whose
+        constructor needs the table ``version`` overrides this; others get it set afterwards."""
+        adapter = cls(dataroot, config, scene)
+        adapter.version = version
+        return adapter
+
+    @classmethod
+    def key_tag(cls) -> str | None:
+        """The name that caches, data sources and leaderboard runs of this dataset carry in their keys and
+        folder names; None keeps them as they were before datasets were plugins (nuScenes' alone)."""
+        return cls.name
 
     @classmethod
     def kind(cls) -> str:

@@ -21,9 +21,8 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from predzoo.config import SceneConfig
-from predzoo.data.adapter import DatasetAdapter
-from predzoo.data.nuscenes_adapter import NuScenesAdapter, SkipSample
+from predzoo.data.adapter import DEFAULT_DATASET, DatasetAdapter
+from predzoo.data.scene import SkipSample
 from predzoo.data.shards import file_digest, temporary_writer, write_shard
 from predzoo.errors import CacheError
 from predzoo.schema import SceneSample
@@ -32,9 +31,7 @@ MANIFEST = "manifest.json"
 CHUNK = 32  # tokens per worker task: small enough for a smooth progress bar
 
 #: the adapter a forked worker uses (set in the parent just before the pool starts)
-_WORKER_ADAPTER: NuScenesAdapter | DatasetAdapter | None = None
-#: the dataset of a nuScenes-format dataroot (the devkit's; SUMO-town is written in it)
-NUSCENES = "nuscenes"
+_WORKER_ADAPTER: DatasetAdapter | None = None
 
 
 @dataclass
@@ -91,13 +88,13 @@ def read_manifest(out: Path) -> dict | None:
 def cache_dataset(out: str | Path) -> str:
     """The dataset a cache was prepared from, so commands that read a cache need no ``--dataset``.
 
-    Its manifest key names it (``dataset``) for every dataset but nuScenes, whose caches predate the
-    field and keep their key; a key without it is therefore nuScenes.
+    Its manifest key names it (``dataset``) for every dataset whose adapter gives a
+    :meth:`~predzoo.data.adapter.DatasetAdapter.key_tag`; a key without it is the default dataset's.
     """
     manifest = read_manifest(Path(out))
     if manifest is None:
         raise CacheError(f"{out} holds no manifest: run `predzoo data prepare` first")
-    return str(manifest.get("key", {}).get("dataset", NUSCENES))
+    return str(manifest.get("key", {}).get("dataset", DEFAULT_DATASET))
 
 
 def _write_manifest(out: Path, manifest: dict) -> None:
@@ -106,51 +103,28 @@ def _write_manifest(out: Path, manifest: dict) -> None:
     os.replace(tmp, out / MANIFEST)
 
 
-def default_scene(dataset: str = NUSCENES) -> SceneConfig:
-    """The scene config a dataset's caches default to (its frequency, history and horizon)."""
-    if dataset == NUSCENES:
-        return SceneConfig()
-    from predzoo.registry import get_dataset_cls
-
-    return get_dataset_cls(dataset).default_scene()
-
-
-def open_adapter(
-    dataroot: str | Path, version: str, config: SceneConfig, dataset: str = NUSCENES
-) -> NuScenesAdapter | DatasetAdapter:
-    """The adapter of ``dataset`` on ``dataroot`` (nuScenes through the devkit, others from the registry)."""
-    if dataset == NUSCENES:
-        return NuScenesAdapter(dataroot, version, config)
-    from predzoo.registry import get_dataset_cls
-
-    return get_dataset_cls(dataset)(dataroot, scene=config)
-
-
 def prepare(
-    dataroot: str | Path,
-    version: str,
+    adapter: DatasetAdapter,
     split: str,
     out: str | Path,
-    config: SceneConfig | None = None,
+    *,
     workers: int = 1,
     shard_size: int = 2048,
     limit: int | None = None,
     progress: Callable[[int, int], None] | None = None,
-    adapter: NuScenesAdapter | DatasetAdapter | None = None,
-    dataset: str = NUSCENES,
+    release: bool = False,
 ) -> PrepareSummary:
-    """Build (or finish) the cache of ``split`` under ``out``; see the module docstring.
+    """Build (or finish) the cache of ``split`` of ``adapter``'s dataroot under ``out``, with the
+    adapter's scene config; see the module docstring.
 
     ``progress(done, total)`` is called as targets are processed; ``limit`` keeps the first targets
-    only (for smoke tests); ``adapter`` reuses an already loaded dataroot; ``dataset`` names a registered
-    dataset plugin (``av2``) whose own scene config is the default.
+    only (for smoke tests); ``release`` lets the adapter free the tables that building samples no
+    longer needs before workers fork (the caller is done with them).
     """
     global _WORKER_ADAPTER
     t0 = time.perf_counter()
-    config = config or default_scene(dataset)
+    config, dataroot, version, tag = adapter.scene, adapter.dataroot, adapter.version, adapter.key_tag()
     out = Path(out)
-    owns_adapter = adapter is None
-    adapter = adapter or open_adapter(dataroot, version, config, dataset)
     tokens = adapter.split_tokens(split)
     out.mkdir(parents=True, exist_ok=True)
     if limit is not None:
@@ -163,8 +137,8 @@ def prepare(
         "tokens_digest": _tokens_digest(tokens),
         "shard_size": shard_size,
     }
-    if dataset != NUSCENES:  # nuScenes caches keep their key (no rebuild)
-        key["dataset"] = dataset
+    if tag is not None:  # the default dataset's caches keep the key they had before datasets were plugins
+        key["dataset"] = tag
     manifest = read_manifest(out)
     if manifest is None or manifest.get("key") != key:
         for old in out.glob("shard-*.bin"):
@@ -198,7 +172,7 @@ def prepare(
         progress(done, total)
     if todo:
         adapter.preload([t for i in todo for t in shards[i]])  # before forking, so every worker shares it
-        if workers > 1 and owns_adapter:
+        if workers > 1 and release:
             adapter.release_tables()  # the index holds what samples need; forked workers stay small
         _WORKER_ADAPTER = adapter
         try:

@@ -8,11 +8,11 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from predzoo.config import SceneConfig
 from predzoo.data.batch import collate, flip_horizontal
 from predzoo.data.cache import read_manifest
 from predzoo.data.shards import ShardReader, file_digest
 from predzoo.errors import CacheError
+from predzoo.scene_config import SceneConfig
 from predzoo.schema import SceneSample
 
 

@@ -22,8 +22,8 @@ from nuscenes.map_expansion.arcline_path_utils import discretize_lane
 from nuscenes.map_expansion.map_api import NuScenesMap
 from scipy.spatial import cKDTree
 
-from predzoo.config import SceneConfig
 from predzoo.geometry import polygon_union, wrap_angle
+from predzoo.scene_config import SceneConfig
 
 
 def centerline_poses(xy: np.ndarray) -> np.ndarray:

@@ -16,10 +16,10 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 
-from predzoo.config import SceneConfig
 from predzoo.data.annotations import PEDESTRIAN, motion_notes
 from predzoo.data.lane_graph import MapLaneGraph
 from predzoo.geometry import wrap_angle
+from predzoo.scene_config import SceneConfig
 from predzoo.schema import END, SceneSample
 
 

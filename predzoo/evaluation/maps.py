@@ -20,11 +20,11 @@ import numpy as np
 import shapely
 from scipy.spatial import cKDTree
 
-from predzoo.config import SceneConfig
 from predzoo.data.lane_graph import MapLaneGraph
 from predzoo.errors import DatarootError
 from predzoo.evaluation.raster import MAP_DIMS, DrivableRaster
 from predzoo.geometry import polygon_union
+from predzoo.scene_config import SceneConfig
 
 
 def _rotation(origin: np.ndarray, inverse: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -108,8 +108,8 @@ class EvalMaps:
 
     @classmethod
     def from_adapter(cls, adapter: object) -> EvalMaps:
-        """Scoring maps for the dataroot a :class:`~predzoo.data.nuscenes_adapter.NuScenesAdapter` reads."""
-        return cls(adapter.dataroot, adapter.config, adapter.lane_graph)  # type: ignore[attr-defined]
+        """Scoring maps for the dataroot a :class:`~predzoo_plugins.datasets.nuscenes.adapter.NuScenesAdapter` reads."""
+        return cls(adapter.dataroot, adapter.scene, adapter.lane_graph)  # type: ignore[attr-defined]
 
     @classmethod
     def from_geometry(

@@ -7,11 +7,11 @@ CPU): no Python loop over samples, modes or points. Definitions (B samples, K mo
 
 - Modes are ranked by probability, most likely first, and equal probabilities keep the order in which
   the prediction lists them (a stable sort). predzoo's decoders already list their modes in a total
-  order (:mod:`predzoo.model.decoding`: cluster size, then spread, then index), so the ranking is the
+  order (:mod:`predzoo.model.sampling_decoder`: cluster size, then spread, then index), so the ranking is the
   decoder's. The devkit ranks with ``np.flip(np.argsort(probs))``, which reverses ties even where
   numpy's argsort is stable and leaves them to the machine's sorting kernel where it is not (AVX-512);
   so the submission writes strictly decreasing probabilities
-  (:func:`~predzoo.evaluation.submission.devkit_probabilities`, a few ULPs at most) and the devkit
+  (:func:`~devkit_probabilities`, a few ULPs at most) and the devkit
   sees this same order.
 - ``minADE_k``: the smallest mean pointwise L2 distance to the ground truth among the top-k modes;
   ``minFDE_k``: the same for the final point.
@@ -475,3 +475,21 @@ def format_table(
                 cells.append(f"{mean:.{d}f} ± {std:.{d}f}" if n > 1 else f"{mean:.{d}f}")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def devkit_probabilities(probs: np.ndarray) -> np.ndarray:
+    """(B, K) float64 copy of ranked probabilities (non-increasing rows), made strictly decreasing.
+
+    From the last mode backwards: ``q_K = p_K`` and ``q_i = max(p_i, nextafter(q_{i+1}, +inf))``. So
+    ``q >= p``, ``q`` differs from ``p`` only inside runs of ties (by a few ULPs), and any sort by
+    ``q`` — stable or not, ascending then flipped as the devkit does — gives the order of the rows.
+    A loop over the K columns, vectorised over B.
+    """
+    q = as_numpy(probs).copy()
+    if q.ndim != 2:
+        raise ValueError(f"probabilities must be (B, K), got shape {q.shape}")
+    if np.any(np.diff(q, axis=1) > 0):
+        raise ValueError("probabilities must be ranked (non-increasing along each row)")
+    for i in range(q.shape[1] - 2, -1, -1):
+        q[:, i] = np.maximum(q[:, i], np.nextafter(q[:, i + 1], np.inf))
+    return q

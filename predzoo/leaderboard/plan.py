@@ -5,7 +5,7 @@ then drives everything else: which runs to train (each distinct encoder × decod
 many tables show it), which shard runs which, where each run lives and how the tables are drawn. It is
 stored in ``runs.json`` so ``--merge`` can join shards without re-reading the registry.
 
-Each run is keyed by :meth:`~predzoo.training.config.RunConfig.digest` *and* by what the digest does not
+Each run is keyed by :meth:`~predzoo.run_config.RunConfig.digest` *and* by what the digest does not
 see: the resolved encoder and decoder presets and the data (dataroot, version, splits). A rerun with the
 same key finds the finished run and never trains it again; an edited preset or another dataset gets a
 new key and a new run folder.
@@ -23,11 +23,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from predzoo.data.cache import NUSCENES
+from predzoo.data.adapter import DEFAULT_DATASET
 from predzoo.errors import PredzooError, did_you_mean
 from predzoo.leaderboard_rows import LeaderboardRow, LeaderboardTable
 from predzoo.pipeline import DataSource
 from predzoo.registry import Presets, load_presets, registry_path
+from predzoo.scene_config import SceneConfig
 
 #: the paper's main columns (Tables 2 and 3) and diversity columns (Tables 4 and 5), accumulator keys.
 MAIN_METRICS: tuple[str, ...] = ("minADE_5", "minADE_10", "MissRate_2_5", "MissRate_2_10", "OffRoadRate")
@@ -61,8 +62,8 @@ class DataSpec:
     test: str
     #: the SUMO-town preset it was simulated from, or ``None`` for a user's dataroot.
     preset: str | None = None
-    #: ``nuscenes`` or a dataset plugin's name (``av2``); SUMO-town is written in either format.
-    dataset: str = NUSCENES
+    #: a dataset plugin's name (``nuscenes``, ``av2``); SUMO-town is written in either format.
+    dataset: str = DEFAULT_DATASET
 
     @classmethod
     def of(cls, source: DataSource, preset: str | None = None) -> DataSpec:
@@ -83,10 +84,20 @@ class DataSpec:
 
     @property
     def key(self) -> list[str]:
-        """What of the data a run's key sees; the dataset only when not nuScenes, so the runs of a
-        nuScenes leaderboard keep the keys (and folders) they had before datasets were plugins."""
+        """What of the data a run's key sees; the dataset's :meth:`~predzoo.data.adapter.DatasetAdapter.key_tag`
+        where it has one, so the runs of a nuScenes leaderboard keep the keys (and folders) they had
+        before datasets were plugins."""
+        from predzoo.registry import get_dataset_cls
+
         key = [self.dataroot, self.version, *self.splits]
-        return key if self.dataset == NUSCENES else [*key, self.dataset]
+        tag = get_dataset_cls(self.dataset).key_tag()
+        return key if tag is None else [*key, tag]
+
+    def scene(self) -> SceneConfig:
+        """The dataset's own scene config, which every run's caches are built with."""
+        from predzoo.registry import get_dataset_cls
+
+        return get_dataset_cls(self.dataset).default_scene()
 
     @property
     def splits(self) -> tuple[str, str, str]:
@@ -102,7 +113,7 @@ class Run:
     seed: int
     #: the run folder's key (see the module docstring).
     key: str
-    #: the :class:`~predzoo.training.config.RunConfig` fields, or ``None`` when the row cannot be built.
+    #: the :class:`~predzoo.run_config.RunConfig` fields, or ``None`` when the row cannot be built.
     config: dict[str, Any] | None = None
     #: why the row cannot be built (an unknown preset, a bad option): the run is reported as failed.
     error: str | None = None
@@ -393,8 +404,7 @@ def resolve_run(
     the finished run's ``metrics.json`` holds this very config and is found again.
     """
     from predzoo.checkpoints import with_cache_horizon
-    from predzoo.data.cache import default_scene
-    from predzoo.training.config import RunConfig
+    from predzoo.run_config import RunConfig
 
     try:
         if encoder not in presets.encoders:
@@ -410,7 +420,7 @@ def resolve_run(
             )
         enc, dec = presets.encoder(encoder), presets.decoder(decoder)
         config = RunConfig.from_dict({**fields, "encoder": encoder, "decoder": decoder, "seed": seed})
-        config = with_cache_horizon(config, default_scene(data.dataset).future_steps)
+        config = with_cache_horizon(config, data.scene().future_steps)
         provenance = _provenance(presets, encoder, decoder)
     except PredzooError as exc:
         key = _hash({"encoder": encoder, "decoder": decoder, "seed": seed, "unbuildable": True})
@@ -424,7 +434,7 @@ def resolve_run(
             "data": data.key,
             # the caches' scene config (schema included): a run trained on samples built another way
             # is another run, never reused
-            "scene": default_scene(data.dataset).digest(),
+            "scene": data.scene().digest(),
         }
     )
     return Run(encoder, decoder, seed, key, config.to_dict(), None, digest, provenance)

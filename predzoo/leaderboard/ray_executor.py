@@ -3,7 +3,7 @@
 The runner's bookkeeping does not change: the same run folders, ``status.json``, resume from
 ``last.pt``, reuse of finished runs by key, and failure reporting. What changes is where a worker runs:
 a Ray task (``num_cpus = --cpus-per-run``, ``num_gpus = --gpus-per-run``) that calls
-:func:`predzoo.leaderboard.worker.scheduled`, in a fresh worker process per run (``max_calls=1``: a
+:func:`predzoo.leaderboard.worker.run_scheduled`, in a fresh worker process per run (``max_calls=1``: a
 crash, an out-of-memory kill or a stuck CUDA context takes one run down, as with the process pool) and
 never retried by Ray (the leaderboard's own rerun is the retry). Events come back through
 ``events.jsonl`` in the run folder, so the run folders (``--out``) and the caches (``$PREDZOO_HOME``)
@@ -133,9 +133,9 @@ def _local_gpus() -> int:
 
 def _run_task(spec_path: str, env: dict[str, str], cwd: str) -> int:
     """The Ray task: one run, in its own worker process (``max_calls=1``)."""
-    from predzoo.leaderboard.worker import scheduled
+    from predzoo.leaderboard.worker import run_scheduled
 
-    return scheduled(spec_path, env, cwd)
+    return run_scheduled(spec_path, env, cwd)
 
 
 class RayWorker(Worker):

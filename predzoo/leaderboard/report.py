@@ -33,7 +33,6 @@ from pathlib import Path
 from typing import Any
 
 from predzoo import __version__
-from predzoo.data.cache import NUSCENES
 from predzoo.errors import PredzooError
 from predzoo.evaluation.metrics import summarize
 from predzoo.evaluation.per_target import PER_TARGET, load_per_target
@@ -50,12 +49,13 @@ from predzoo.leaderboard.runner import (
     RUNS_JSON,
     TRAINING,
     RunRecord,
-    recorded,
+    read_recorded,
     write_runs_json,
 )
 from predzoo.leaderboard.stats import HOLDS, INCONCLUSIVE, MIN_SEEDS, PerTarget, t_interval, verdict
 from predzoo.leaderboard.worker import STATUS, read_json, write_json
-from predzoo.training.config import RunConfig
+from predzoo.registry import get_dataset_cls
+from predzoo.run_config import RunConfig
 from predzoo.training.trainer import SELECT_METRIC
 
 DIGITS = 3
@@ -319,8 +319,8 @@ def _settings(plan: Plan, shards: Sequence[str]) -> list[str]:
     data = f"`{d.dataroot}` ({d.version}; train `{d.train}`, model selection `{d.select}`, test `{d.test}`)"
     if d.preset:
         data = f"SUMO-town `{d.preset}`: {data}"
-    if d.dataset != NUSCENES:
-        data = f"{d.dataset} {data}"
+    if (tag := get_dataset_cls(d.dataset).key_tag()) is not None:
+        data = f"{tag} {data}"
     over = ", ".join(f"{k}={v}" for k, v in sorted(plan.overrides.items()))
     configs = [r.config for r in plan.runs if r.config is not None]
     schedule = f" ({RunConfig.from_dict(configs[0]).schedule_summary()})" if configs else ""
@@ -351,7 +351,7 @@ def write_report(
     :param machines: where this sitting's runs trained (:func:`predzoo.machine.describe`), likewise.
     """
     out = Path(out)
-    before = recorded(out / RUNS_JSON)
+    before = read_recorded(out / RUNS_JSON)
     commands = list(dict.fromkeys([*before["commands"], *commands]))
     machines = list(dict.fromkeys([*before["machines"], *machines]))
     (out / "tables").mkdir(parents=True, exist_ok=True)
@@ -371,7 +371,7 @@ def write_report(
             (r.row.label if not r.baseline else "constant velocity"): r.metrics for r in rows if r.metrics
         }
         if plots and shown:
-            from predzoo.reports.plots import plot_metrics_bars
+            from predzoo.plots import plot_metrics_bars
 
             errors = {
                 label: {m: t_interval([x[m] for x in ms if m in x])[1] for m in table.metrics}
@@ -394,7 +394,7 @@ def write_report(
                 f"{comparison_markdown(table, comps)}\n"
             )
             if plots:
-                from predzoo.reports.plots import plot_differences
+                from predzoo.plots import plot_differences
 
                 png = plot_differences(
                     {
@@ -535,7 +535,7 @@ def convergence_section(
     lines.append("")
     if not plots:
         return lines
-    from predzoo.reports.plots import plot_validation_curves
+    from predzoo.plots import plot_validation_curves
 
     curves = {
         f"{enc} + {dec}": [(rec.seed, c.curve, c.finetune_start, c.best_epoch) for rec, c in runs]
@@ -646,4 +646,4 @@ def _found_in(folder: Path, records: Sequence[RunRecord]) -> None:
             r.run_dir = str(here.resolve())
             status = read_json(here / STATUS)
             if status is not None and isinstance(status.get("wall_s"), int | float):
-                r.take_account(status)
+                r.update_from_status(status)

@@ -28,7 +28,7 @@ from predzoo import __version__
 from predzoo.errors import PredzooError
 from predzoo.leaderboard.plan import DataSpec, Plan, Run
 from predzoo.leaderboard.worker import LOG, METRICS, SPEC, STATUS, read_json, update_status, write_json
-from predzoo.training.config import RunConfig
+from predzoo.run_config import RunConfig
 
 RUNS_JSON = "runs.json"
 #: what the header line of each attempt in ``worker.log`` says after its date ("--- DATE attempt of RUN")
@@ -77,7 +77,7 @@ class RunRecord:
         d.pop("started")
         return d
 
-    def take_account(self, status: dict[str, Any]) -> None:
+    def update_from_status(self, status: dict[str, Any]) -> None:
         """Worker time and attempts from the run's ``status.json``, the run's own account of them."""
         self.wall_s, self.attempts = status.get("wall_s"), int(status.get("attempts", 0))
 
@@ -96,7 +96,7 @@ class RunRecord:
         return rec
 
 
-def finished(run: Run, run_dir: Path) -> dict[str, Any] | None:
+def read_finished(run: Run, run_dir: Path) -> dict[str, Any] | None:
     """The ``metrics.json`` of a finished run of this exact config, else ``None``.
 
     Both configs go through :meth:`RunConfig.from_dict`, so a run finished before a field was added
@@ -117,7 +117,7 @@ def _load_done(rec: RunRecord, run_dir: Path, data: dict[str, Any]) -> None:
     rec.state, rec.error = DONE, None
     rec.metrics, rec.constant_velocity = data["metrics"], data.get("constant_velocity")
     rec.best_epoch = data.get("best_epoch")
-    rec.take_account(status)
+    rec.update_from_status(status)
 
 
 def write_runs_json(
@@ -131,7 +131,7 @@ def write_runs_json(
     """Write ``runs.json``: the plan, every record, the shards, the command lines that worked on this
     output and the machines they ran on (``commands``, ``machines``; ``None`` keeps those the file
     already lists)."""
-    before = recorded(path)
+    before = read_recorded(path)
     write_json(
         path,
         {
@@ -149,7 +149,7 @@ def write_runs_json(
 RECORDED = ("commands", "machines")
 
 
-def recorded(path: Path) -> dict[str, list[str]]:
+def read_recorded(path: Path) -> dict[str, list[str]]:
     """The command lines and machines a ``runs.json`` lists (empty lists where the file is missing,
     unreadable or older than the key), read once."""
     try:
@@ -175,7 +175,7 @@ def prepare_caches(
     caches: dict[str, Path] = {}
     for role, split in zip(("train", "select", "test"), data.splits, strict=True):
         done = next((p for r, p in caches.items() if getattr(data, r) == split), None)
-        caches[role] = done or pipeline.prepared(
+        caches[role] = done or pipeline.ensure_cache(
             source,
             split,
             workers=workers,
@@ -235,7 +235,7 @@ class Runner:
             if rec.state == ELSEWHERE or run.error is not None:
                 continue
             run_dir = self.out / "runs" / run.folder
-            data = finished(run, run_dir)
+            data = read_finished(run, run_dir)
             if data is not None:
                 _load_done(rec, run_dir, data)
                 rec.reused = True
@@ -312,7 +312,7 @@ class Runner:
 
     def _finish(self, run: Run, rec: RunRecord, rc: int, worker: Worker | None = None) -> None:
         run_dir = self.out / "runs" / run.folder
-        data = finished(run, run_dir)
+        data = read_finished(run, run_dir)
         status = read_json(run_dir / STATUS) or {}
         if rc == 0 and data is not None:
             _load_done(rec, run_dir, data)
@@ -330,7 +330,7 @@ class Runner:
                     f"worker {how}; last lines of {run_dir / 'worker.log'}: {_tail(run_dir / 'worker.log')}"
                 )
                 update_status(run_dir, state=FAILED, error=rec.error)
-            rec.take_account(status)
+            rec.update_from_status(status)
         self._changed(rec)
 
     def run(self) -> list[RunRecord]:

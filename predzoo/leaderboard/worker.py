@@ -41,9 +41,10 @@ PRELOAD = (
     "torch_geometric",
     "predzoo.leaderboard",
     "predzoo.training.trainer",
-    "predzoo.evaluation.report",
+    "predzoo.evaluation.scoring",
     "predzoo.evaluation.evaluate",
-    "predzoo.reports.plots",
+    "predzoo.pipeline",
+    "predzoo.plots",
     "predzoo.registry",
     "predzoo_plugins.graph_layers",
     "predzoo_plugins.decoders.pgp",
@@ -52,6 +53,8 @@ PRELOAD = (
     "predzoo_plugins.decoders.traversal_only",
     "predzoo_plugins.decoders.goals_lv",
     "predzoo_plugins.datasets.av2",
+    "predzoo_plugins.datasets.nuscenes",
+    "predzoo_plugins.datasets.nuscenes.adapter",
 )
 #: at most one ``step`` event per this many seconds reaches the parent.
 STEP_EVERY_S = 0.5
@@ -187,9 +190,9 @@ def work(spec: dict[str, Any], run_dir: Path) -> dict[str, Any]:
     import torch
 
     from predzoo.checkpoints import LAST
-    from predzoo.evaluation.report import evaluate_run
     from predzoo.leaderboard.plan import DataSpec
-    from predzoo.training.config import RunConfig
+    from predzoo.pipeline import score_run
+    from predzoo.run_config import RunConfig
     from predzoo.training.trainer import train
 
     if spec.get("threads"):
@@ -207,7 +210,7 @@ def work(spec: dict[str, Any], run_dir: Path) -> dict[str, Any]:
         on_event=_Events(),
     )
     emit({"event": "evaluate"})
-    metrics, _ = evaluate_run(run_dir, caches["test"], source, device=spec.get("device", "cpu"))
+    metrics, _ = score_run(run_dir, caches["test"], source, device=spec.get("device", "cpu"))
     return metrics
 
 
@@ -293,7 +296,7 @@ def child(spec_path: str, env: dict[str, str], cwd: str, conn: Any) -> None:
 EVENTS = "events.jsonl"
 
 
-def scheduled(spec_path: str, env: dict[str, str], cwd: str) -> int:
+def run_scheduled(spec_path: str, env: dict[str, str], cwd: str) -> int:
     """Entry point of a worker started by a scheduler (a Ray task): events go to ``events.jsonl``.
 
     The run folder must be on a file system the leaderboard sees too (it is on one machine, and on a

@@ -1,19 +1,38 @@
-"""The model: the shared lane-graph encoder, the decoder/graph-layer base classes and :class:`Predictor`."""
+"""The model: the shared lane-graph encoder, the decoder/graph-layer base classes and :class:`Predictor`.
 
-from predzoo.model.base import Decoder, EncoderDims, GraphLayer, NoConfig
-from predzoo.model.encoder import Encoder, EncoderConfig
-from predzoo.model.predictor import Predictor
-from predzoo.model.types import EncoderOutput, Prediction, Targets
+The names are resolved on first use, so that importing a light module of the package
+(:mod:`~predzoo.model.encoder_config`, :mod:`~predzoo.model.types`) does not import torch-geometric.
+"""
 
-__all__ = [
-    "Decoder",
-    "Encoder",
-    "EncoderConfig",
-    "EncoderDims",
-    "EncoderOutput",
-    "GraphLayer",
-    "NoConfig",
-    "Prediction",
-    "Predictor",
-    "Targets",
-]
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+#: public name → module that defines it
+_EXPORTS = {
+    "Decoder": "predzoo.model.base",
+    "EncoderDims": "predzoo.model.base",
+    "GraphLayer": "predzoo.model.base",
+    "Encoder": "predzoo.model.encoder",
+    "EncoderConfig": "predzoo.model.encoder_config",
+    "NoConfig": "predzoo.options",
+    "Predictor": "predzoo.model.predictor",
+    "EncoderOutput": "predzoo.model.types",
+    "Prediction": "predzoo.model.types",
+    "Targets": "predzoo.model.types",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'predzoo.model' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return __all__

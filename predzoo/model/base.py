@@ -13,14 +13,8 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor, nn
 
-from predzoo.checked_config import build_config, config_dict
-from predzoo.errors import PluginError
 from predzoo.model.types import EncoderOutput, Prediction, Targets
-
-
-@dataclass(frozen=True)
-class NoConfig:
-    """The config of a plugin without options."""
+from predzoo.options import Configurable, config_dict
 
 
 @dataclass(frozen=True)
@@ -29,27 +23,6 @@ class EncoderDims:
 
     motion: int = 32
     node: int = 32
-
-
-class Configurable:
-    name: ClassVar[str] = ""
-    Config: ClassVar[type] = NoConfig
-
-    @classmethod
-    def make_config(cls, config: Any = None, **options: Any) -> Any:
-        """``config`` (an instance of ``Config``) or ``Config`` built from ``options``, checked."""
-        where = f"{cls.kind()} '{cls.name}'"
-        if config is None:
-            return build_config(cls.Config, options, where)
-        if not isinstance(config, cls.Config):
-            raise PluginError(f"{where}: expected a {cls.Config.__name__}, got {type(config).__name__}")
-        if options:
-            return build_config(cls.Config, {**config_dict(config), **options}, where)
-        return config
-
-    @classmethod
-    def kind(cls) -> str:
-        return "plugin"
 
 
 class Decoder(Configurable, nn.Module):

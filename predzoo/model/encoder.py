@@ -15,9 +15,6 @@ GRUs, and a masked agent, a padded node or a padding pose has no influence on an
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Any
-
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -25,40 +22,10 @@ from torch_geometric.utils import to_undirected
 
 from predzoo.data.batch import PROXIMAL, SUCCESSOR, Batch
 from predzoo.model.base import EncoderDims, GraphLayer
+from predzoo.model.encoder_config import EncoderConfig
 from predzoo.model.gru import gru_last_state
 from predzoo.model.layers import ConcatLinear, scaled_dot_attention
 from predzoo.model.types import EncoderOutput
-
-
-@dataclass(frozen=True)
-class EncoderConfig:
-    """Encoder sizes and the ablation switches of paper Table 2 (defaults: the full ``gat2`` encoder)."""
-
-    #: include proximal (lane-change) edges in the graph layers and in the traversal policy.
-    proximal_edges: bool = True
-    #: update node encodings with nearby agents' encodings (agent-node attention).
-    agent_attention: bool = True
-    #: registry name of the graph layer plugin (``none``, ``gcn``, ``gat``, or a third party's).
-    graph_layer: str = "gat"
-    num_layers: int = 2
-    #: options for the graph layer's own ``Config``.
-    graph_layer_options: dict[str, Any] = field(default_factory=dict)
-    target_features: int = 5
-    agent_features: int = 6
-    node_features: int = 5
-    #: append to every pose of a node a flag that is 1 when the node has no successor edge inside the
-    #: crop (the lane leaves the extent or ends). The paper's node features (§3) have no such flag, so
-    #: the default is off; the reference implementation (nachiket92/PGP, ``add_boundary_flag``) always
-    #: appends it: set ``boundary_flag = true`` in an encoder preset for its choice.
-    boundary_flag: bool = False
-    #: size of the linear embedding before each GRU (16).
-    embed_dim: int = 16
-    #: GRU hidden size = size of every encoding (32).
-    hidden_dim: int = 32
-
-    def __post_init__(self) -> None:
-        if self.num_layers < 0:
-            raise ValueError(f"num_layers must be >= 0, got {self.num_layers}")
 
 
 class SequenceEncoder(nn.Module):
@@ -157,7 +124,7 @@ class Encoder(nn.Module):
     Args:
         config: an :class:`EncoderConfig` (the switches of paper Table 2).
         graph_layer: the graph layer class for the slot (``config.graph_layer`` names it; the registry
-            resolves the name: :func:`predzoo.registry.build_encoder`).
+            resolves the name: :func:`predzoo.registry.build_predictor`).
 
     Shapes:
         - **input:** a batch of B samples, N padded nodes, A padded agents

@@ -15,7 +15,7 @@ its backward was the largest single cost of a training step. This scan
 The arithmetic is ``nn.GRU``'s (PyTorch's gate order r, z, n; ``n = tanh(W_in x + b_in + r ⊙ (W_hn h +
 b_hn))``, ``h' = (1 − z) ⊙ n + z ⊙ h``, tanh taken as 2σ(2x) − 1, which is faster on the CPU) with the
 module's own parameters, so checkpoints are unchanged;
-``tests/test_gru_scan.py`` checks outputs and gradients against ``nn.GRU``. Off the CPU the encoder
+``tests/model/test_gru_scan.py`` checks outputs and gradients against ``nn.GRU``. Off the CPU the encoder
 keeps ``nn.GRU`` (cuDNN's fused GRU on CUDA), which this scan does not beat.
 """
 
@@ -42,7 +42,6 @@ def gru_last_state(x: Tensor, batch_sizes: list[int], gru: nn.GRU) -> Tensor:
         return _GRUScan.apply(x, batch_sizes, *weights)
     with torch.no_grad():
         return _scan(x, batch_sizes, *weights)
-
 
 
 def _scan(
@@ -141,7 +140,6 @@ class _GRUScan(torch.autograd.Function):
                 torch.mm(d_gi[:m], w_ih, out=d_x[rows])
             torch.addmm(gz[:m], d_gh[:m], w_hh, out=dh[:m])
         return d_x, None, d_w_ih, d_b_ih, d_w_hh, d_b_hh
-
 
 
 def _tanh_(x: Tensor) -> Tensor:

@@ -156,7 +156,7 @@ def batched_kmeans(
     A row whose assignment stops changing is at a fixed point (the same labels give the same means, which
     give the same labels), so it leaves the loop and the remaining iterations run on the rows still
     moving only: the result is that of iterating every row ``iters`` times (:func:`predzoo.testing.reference_kmeans`,
-    the reference ``tests/test_model_kmeans.py`` holds it to), at a fraction of the cost when rows settle
+    the reference ``tests/model/test_kmeans.py`` holds it to), at a fraction of the cost when rows settle
     at different iterations (issue 10: at S = 1000 a trained PGP's rows settle between iterations 4
     and 40). Bit for bit on the CPU, where a batched matrix product gives each row the same digits
     whatever the batch size; cuBLAS may pick another kernel for the smaller batch, so on a GPU a

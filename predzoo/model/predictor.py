@@ -7,12 +7,12 @@ from typing import Any, Literal
 import torch
 from torch import Tensor, nn
 
-from predzoo.checked_config import config_dict
 from predzoo.data.batch import Batch
 from predzoo.errors import PluginError
 from predzoo.model.base import Decoder
 from predzoo.model.encoder import Encoder
 from predzoo.model.types import EncoderOutput, Prediction, Targets
+from predzoo.options import config_dict
 
 Stage = Literal["pretrain", "finetune"]
 STAGES: tuple[str, ...] = ("pretrain", "finetune")

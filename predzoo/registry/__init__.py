@@ -9,7 +9,8 @@ Three pieces, one idea (the pytest split of hook specs, plugin manager and confi
 - :mod:`~predzoo.registry.registry_file` reads ``registry.toml``: named encoder and decoder presets and
   the leaderboard's tables;
 
-and :mod:`~predzoo.registry.models` builds whole models from those names.
+and :mod:`~predzoo.registry.models` builds whole models from those names (imported on first use, as it
+needs torch: looking names up does not).
 """
 
 from __future__ import annotations
@@ -17,12 +18,8 @@ from __future__ import annotations
 from predzoo.registry.components import (
     Catalog,
     Component,
-    build_dataset,
-    build_decoder,
-    build_graph_layer,
     catalog,
     get_component,
-    get_dataset,
     get_dataset_cls,
     get_decoder,
     get_decoder_cls,
@@ -32,9 +29,9 @@ from predzoo.registry.components import (
     list_datasets,
     list_decoders,
     list_graph_layers,
+    open_dataset,
     plugin_leaderboard_rows,
 )
-from predzoo.registry.models import build_encoder, build_predictor, build_predictor_from_config
 from predzoo.registry.plugin_manager import (
     DISABLE_AUTOLOAD_ENV,
     ENTRY_POINT_GROUP,
@@ -64,16 +61,10 @@ __all__ = [
     "PluginInfo",
     "PluginManager",
     "Presets",
-    "build_dataset",
-    "build_decoder",
-    "build_encoder",
-    "build_graph_layer",
     "build_plugin_manager",
     "build_predictor",
-    "build_predictor_from_config",
     "catalog",
     "get_component",
-    "get_dataset",
     "get_dataset_cls",
     "get_decoder",
     "get_decoder_cls",
@@ -86,8 +77,17 @@ __all__ = [
     "list_graph_layers",
     "list_plugins",
     "load_presets",
+    "open_dataset",
     "packaged_registry",
     "plugin_leaderboard_rows",
     "registry_path",
     "reset_plugin_manager",
 ]
+
+
+def __getattr__(name: str) -> object:
+    if name == "build_predictor":
+        from predzoo.registry.models import build_predictor
+
+        return build_predictor
+    raise AttributeError(f"module 'predzoo.registry' has no attribute {name!r}")

@@ -14,22 +14,28 @@ one wins"; an unknown name is an error listing the known ones.
 from __future__ import annotations
 
 import fnmatch
+import importlib
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
-from predzoo.data.adapter import DatasetAdapter
 from predzoo.errors import PluginError, did_you_mean
 from predzoo.leaderboard_rows import LeaderboardRow
-from predzoo.model.base import Decoder, EncoderDims, GraphLayer
 from predzoo.registry.plugin_manager import PluginInfo, PluginManager, get_plugin_manager
 
-#: kind → (hook name, base class, plural used in messages)
-KINDS: dict[str, tuple[str, type, str]] = {
-    "decoder": ("predzoo_register_decoders", Decoder, "decoders"),
-    "graph_layer": ("predzoo_register_graph_layers", GraphLayer, "graph layers"),
-    "dataset": ("predzoo_register_datasets", DatasetAdapter, "datasets"),
+if TYPE_CHECKING:
+    from predzoo.data.adapter import DatasetAdapter
+    from predzoo.model.base import Decoder, EncoderDims, GraphLayer
+    from predzoo.scene_config import SceneConfig
+
+#: kind → (hook name, "module:class" of the base class, plural used in messages); the bases are
+#: imported when plugins are first collected, so importing the registry does not import torch
+KINDS: dict[str, tuple[str, str, str]] = {
+    "decoder": ("predzoo_register_decoders", "predzoo.model.base:Decoder", "decoders"),
+    "graph_layer": ("predzoo_register_graph_layers", "predzoo.model.base:GraphLayer", "graph layers"),
+    "dataset": ("predzoo_register_datasets", "predzoo.data.adapter:DatasetAdapter", "datasets"),
 }
 _NAME = re.compile(r"^[a-z][a-z0-9_]*$")
 
@@ -69,8 +75,14 @@ def _call_each(pm: PluginManager, hook_name: str) -> list[tuple[PluginInfo, Any]
     return answers
 
 
+def _base(kind: str) -> type:
+    module, _, name = KINDS[kind][1].partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
 def _collect(pm: PluginManager, kind: str) -> dict[str, Component]:
-    hook_name, base, _ = KINDS[kind]
+    hook_name, _, _ = KINDS[kind]
+    base = _base(kind)
     found: dict[str, Component] = {}
     for info, result in _call_each(pm, hook_name):
         if result is None:
@@ -103,11 +115,11 @@ def _collect(pm: PluginManager, kind: str) -> dict[str, Component]:
 
 def _collect_rows(pm: PluginManager) -> list[LeaderboardRow]:
     rows = []
-    for info, result in _call_each(pm, "predzoo_leaderboard_rows"):
+    for info, result in _call_each(pm, "predzoo_register_leaderboard_rows"):
         for row in result or ():
             if not isinstance(row, LeaderboardRow):
                 raise PluginError(
-                    f"{info.describe()}: predzoo_leaderboard_rows() returned {row!r}, not a LeaderboardRow"
+                    f"{info.describe()}: predzoo_register_leaderboard_rows() returned {row!r}, not a LeaderboardRow"
                 )
             rows.append(row)
     return rows
@@ -197,17 +209,20 @@ def get_dataset_cls(name: str) -> type[DatasetAdapter]:
     return get_component("dataset", name).cls
 
 
-def get_dataset(name: str, dataroot: str, **options: Any) -> DatasetAdapter:
+def open_dataset(
+    name: str,
+    dataroot: str | Path,
+    *,
+    version: str = "",
+    scene: SceneConfig | None = None,
+    **options: Any,
+) -> DatasetAdapter:
+    """The adapter of dataset ``name`` on ``dataroot`` (its table ``version`` where it has one), with the
+    scene config ``scene`` (default: the dataset's own) and its options checked against its ``Config``."""
     cls = get_dataset_cls(name)
-    return cls(dataroot, cls.make_config(**options))
+    return cls.open(dataroot, version=version, scene=scene, config=cls.make_config(**options))
 
 
 def plugin_leaderboard_rows() -> list[LeaderboardRow]:
-    """Rows that plugins add to the leaderboard (hook ``predzoo_leaderboard_rows``)."""
+    """Rows that plugins add to the leaderboard (hook ``predzoo_register_leaderboard_rows``)."""
     return list(catalog().leaderboard_rows)
-
-
-#: STYLE aliases: ``build_*`` reads better where the result is stored.
-build_decoder = get_decoder
-build_graph_layer = get_graph_layer
-build_dataset = get_dataset

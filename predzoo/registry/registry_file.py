@@ -34,10 +34,10 @@ from typing import Any
 
 import tomllib
 
-from predzoo.checked_config import build_config, config_dict
 from predzoo.errors import PluginError, did_you_mean
 from predzoo.leaderboard_rows import LeaderboardRow, LeaderboardTable
-from predzoo.model.encoder import EncoderConfig
+from predzoo.model.encoder_config import EncoderConfig
+from predzoo.options import build_config, config_dict
 from predzoo.registry.components import get_component, get_decoder
 
 REGISTRY_ENV = "PREDZOO_REGISTRY"

@@ -31,9 +31,9 @@ from predzoo.data.batch import NODE_YAW, Batch
 from predzoo.data.dataset import CacheDataset, make_loader
 from predzoo.errors import PredzooError
 from predzoo.model.predictor import Predictor
-from predzoo.reports.plots import plot_learning_curves
+from predzoo.plots import plot_learning_curves
+from predzoo.run_config import RunConfig
 from predzoo.seeding import on_deterministic_kernels, step_generator
-from predzoo.training.config import RunConfig
 from predzoo.training.tensorboard import open_event_log
 
 #: the validation metric that picks the best checkpoint (lower is better)

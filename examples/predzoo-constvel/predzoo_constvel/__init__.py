@@ -57,7 +57,7 @@ def predzoo_register_decoders() -> list[type[Decoder]]:
 
 
 @hookimpl
-def predzoo_leaderboard_rows() -> list[LeaderboardRow]:
+def predzoo_register_leaderboard_rows() -> list[LeaderboardRow]:
     return [
         LeaderboardRow(
             table="decoder_ablation", encoder="gat2", decoder="constvel", label="Constant velocity"

@@ -37,12 +37,12 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from predzoo.config import SceneConfig
 from predzoo.data.adapter import DatasetAdapter, SubmissionFormat
 from predzoo.data.annotations import PEDESTRIAN, VEHICLE, motion_states
 from predzoo.data.lane_graph import MapLaneGraph, centerline_poses
 from predzoo.data.scene import AgentFrame, SkipSample, assemble_sample, history_features, inside_extent
 from predzoo.errors import DatarootError
+from predzoo.scene_config import SceneConfig
 from predzoo.schema import SceneSample
 
 #: AV2's grid: 10 Hz, 110 steps, the first 50 observed (``av2.datasets.motion_forecasting.constants``).
@@ -196,8 +196,8 @@ class AV2Adapter(DatasetAdapter):
     def synthesize_sumo_town(
         cls, out: str | Path, preset: str, seed: int, progress: Callable[[str, float], None] | None = None
     ) -> Path:
-        """SUMO-town as AV2 scenarios and maps (:mod:`predzoo_plugins.datasets.av2.sumo_town`)."""
-        from predzoo_plugins.datasets.av2.sumo_town import synthesize_av2
+        """SUMO-town as AV2 scenarios and maps (:mod:`predzoo_plugins.datasets.av2.writer`)."""
+        from predzoo_plugins.datasets.av2.writer import synthesize_av2
 
         return synthesize_av2(out, preset, seed, progress)
 

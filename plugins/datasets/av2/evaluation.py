@@ -16,11 +16,11 @@ from pathlib import Path
 import numpy as np
 import shapely
 
-from predzoo.config import SceneConfig
 from predzoo.data.lane_graph import MapLaneGraph
 from predzoo.errors import DatarootError
 from predzoo.evaluation.maps import EvalMaps, drivable_union
 from predzoo.evaluation.raster import DrivableRaster
+from predzoo.scene_config import SceneConfig
 
 #: the K the AV2 leaderboard reports, and its miss threshold (metres)
 AV2_KS = (1, 6)

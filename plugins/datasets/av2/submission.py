@@ -15,7 +15,7 @@ scenario has one scored track, its focal track (single-agent benchmark); a sampl
 * Modes: the top 6 (the benchmark's K), most likely first, their probabilities clipped at 0 and
   renormalised over those 6 (uniform if they sum to 0), as :mod:`.evaluation` scores them.
   ``from_parquet`` re-ranks rows with pandas' unstable sort by probability, which may swap tied modes;
-  :func:`~predzoo.evaluation.submission.devkit_probabilities` makes them strictly decreasing by a few
+  :func:`~predzoo.evaluation.metrics.devkit_probabilities` makes them strictly decreasing by a few
   ULPs so the file reads back in predzoo's order.
 """
 
@@ -33,11 +33,10 @@ from av2.datasets.motion_forecasting.eval.submission import ChallengeSubmission
 from predzoo_plugins.datasets.av2.adapter import STEP_HZ
 from predzoo_plugins.datasets.av2.evaluation import AV2_KS
 
-from predzoo.config import SceneConfig
 from predzoo.errors import SubmissionError
 from predzoo.evaluation.maps import local_to_global
-from predzoo.evaluation.metrics import as_numpy, top_modes
-from predzoo.evaluation.submission import devkit_probabilities
+from predzoo.evaluation.metrics import as_numpy, devkit_probabilities, top_modes
+from predzoo.scene_config import SceneConfig
 
 if TYPE_CHECKING:
     from predzoo.data.batch import Batch

@@ -1,9 +1,0 @@
-"""``python -m predzoo.data.sumo_town synth --out DIR`` / ``report DIR``."""
-
-from __future__ import annotations
-
-import sys
-
-from .cli import main
-
-sys.exit(main())

@@ -1,1 +1,0 @@
-"""Reports: prediction plots, metric bar charts (tables are in :mod:`predzoo.evaluation.metrics`)."""
