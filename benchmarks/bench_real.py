@@ -1,4 +1,4 @@
-"""Model cost on real-sized lane graphs (issue 10): the first 32 targets of a prepared cache.
+"""Model cost on real-sized lane graphs: the first 32 targets of a prepared cache.
 
 The synthetic graphs of ``bench_model.py`` have 8 or 32 nodes; SUMO-town and nuScenes scenes have up to
 ~90 in the extent, and route attention, traversal sampling and K-means all grow with that. This file
@@ -146,7 +146,7 @@ def measure(
     """
     try:
         from predzoo.seeding import deterministic_kernels
-    except ImportError as exc:  # a checkout from before 17 December, whose trainer ran the default kernels
+    except ImportError as exc:  # an older checkout, whose trainer ran the default kernels
         if exc.name != "predzoo.seeding":
             raise
         _note("this checkout has no deterministic kernels: timed with the default ones, as its trainer ran")
@@ -241,7 +241,7 @@ def _note(message: str) -> None:
 
 def _gat2_pgp(samples: int) -> Any:
     """A fresh gat2 + pgp model drawing ``samples`` trajectories, in this checkout's API or in that of
-    the checkouts before 17 December (``Predictor.from_presets``, one ``num_samples``), so that the
+    older checkouts (``Predictor.from_presets``, one ``num_samples``), so that the
     issue's baseline (main@06b2669) can be timed by this script."""
     try:
         from predzoo.registry import build_predictor

@@ -1,5 +1,5 @@
 """Why a sampling decoder's modes go off the road: the raw samples against the K cluster centres, and
-what the off-road samples have in common (issue 9).
+what the off-road samples have in common.
 
 Scores a run's ``best.pt`` on a cache with the same batches and generators as ``predzoo evaluate``:
 

@@ -1,4 +1,4 @@
-"""What early stopping (``--patience P``) would have done to a finished leaderboard sweep (issue 11).
+"""What early stopping (``--patience P``) would have done to a finished leaderboard sweep.
 
 Replays each run's ``log.jsonl`` (validation minADE_10 and seconds per epoch) through the trainer's own
 rule, :meth:`predzoo.run_config.RunConfig.patience_exhausted`, and reports, per patience, the share

@@ -39,8 +39,8 @@ def deterministic_kernels(device: str | torch.device = "cpu") -> Iterator[None]:
     Deterministic mode also fills every new uninitialised tensor with NaN by default
     (``torch.utils.deterministic.fill_uninitialized_memory``), a debugging aid against reading memory
     never written. predzoo writes every tensor it allocates before reading it, so the fill is turned
-    off here: it wrote each of the decoders' and the GRU scan's buffers once more (issue 10: 3 ms of a
-    90 ms inference at S = 1000), and results are the same bits either way.
+    off here: it wrote each of the decoders' and the GRU scan's buffers once more (about 3 % of an
+    inference at S = 1000), and results are the same bits either way.
     """
     if torch.device(device).type != "cpu":
         yield

@@ -1,6 +1,6 @@
 """Did each leaderboard run converge? Its validation curve from ``log.jsonl``, and the wall time of a sweep.
 
-A table is only as good as the training behind it (issue 11): a row whose model was still improving
+A table is only as good as the training behind it: a row whose model was still improving
 when training stopped, or whose selected epoch is one lucky dip of a noisy curve, says little about its
 architecture. For every finished run this reads the per-epoch validation metric the trainer selects on
 (``SELECT_METRIC`` on the model-selection split) and reports

@@ -157,8 +157,7 @@ def batched_kmeans(
     give the same labels), so it leaves the loop and the remaining iterations run on the rows still
     moving only: the result is that of iterating every row ``iters`` times (:func:`predzoo.testing.reference_kmeans`,
     the reference ``tests/model/test_kmeans.py`` holds it to), at a fraction of the cost when rows settle
-    at different iterations (issue 10: at S = 1000 a trained PGP's rows settle between iterations 4
-    and 40). Bit for bit on the CPU, where a batched matrix product gives each row the same digits
+    at different iterations (at S = 1000 a trained PGP's rows settle between iterations 4 and 40). Bit for bit on the CPU, where a batched matrix product gives each row the same digits
     whatever the batch size; cuBLAS may pick another kernel for the smaller batch, so on a GPU a
     near-tie label can differ (still a valid Lloyd iteration).
 

@@ -189,7 +189,7 @@ class ConcatLinear(nn.Module):
         its table row by ``index`` (R,), and each ``per_row`` part ``{i: x_i}`` (``x_i`` of R rows) is
         added into the looked-up rows by an in-place matrix product. Every part must be given once.
 
-        Why (issue 10): S samples of a target share h_motion, a route's context or a goal and differ
+        Why: S samples of a target share h_motion, a route's context or a goal and differ
         only in the latent z, so the sum over parts is made per shared row, and the ``(R × out_dim)``
         tensor is written once, not once per part and per sum.
         """
@@ -382,8 +382,7 @@ class AttentionPool(nn.Module):
         once for each triple some path uses, as the rows ``[e·v, e]`` of a table with ``e = exp(s − m)``
         (``m`` the largest score of the owner, per head). Every path's context is then one sum of its
         rows, ``Σ e·v / Σ e`` per head (``F.embedding_bag``), the softmax-weighted mean of its values.
-        No ``(paths × positions × embed_dim)`` tensor is materialised, and the gradient is autograd's
-        (issue 10).
+        No ``(paths × positions × embed_dim)`` tensor is materialised, and the gradient is autograd's.
 
         A path whose scores all lie far below its owner's largest (~70 in float32) would lose its weights
         to underflow; such rows (none in practice) are recomputed exactly by :meth:`along_paths_gathered`.

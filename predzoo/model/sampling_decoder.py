@@ -1,42 +1,21 @@
-"""What the sampling decoders (PGP, LV-only, Traversal-only, Goals+LV) share: S samples → K modes, and
-the winner-takes-all regression loss on those modes.
+"""What the sampling decoders (PGP, LV-only, Traversal-only, Goals+LV) share: S samples → K modes by
+batched K-means, and the winner-takes-all loss on those modes.
 
-Loss choice. The paper (eq. 5, appendix A.6) and the public reference both apply the winner-takes-all ADE
-to the K *cluster centres*, not to the raw samples. We keep that, because the centres are exactly what is
-evaluated (minADE_K is computed on them), and make it well defined: the K-means assignment is computed
-without gradient, then each centre is recomputed as the differentiable mean of its member samples, so the
-winning mode's gradient reaches every sample of its cluster (1/n each). Empty clusters (possible when
-samples coincide, e.g. Traversal-only decoding one ground-truth traversal) get probability 0 and are
-excluded from the minimum instead of producing a division by zero.
-
-Mode probabilities and order (``SamplingConfig.ranking``). The paper (§4.3) says only that the K cluster
-centres are the predictions; it gives them no scores. predzoo's default, ``"size"``, is the empirical mass of
-each cluster, ``probability = cluster size / S``, so a mode's probability is the share of the sampled
-trajectories it summarises. Sizes tie often (S = 1000 samples in K = 10 clusters), and a tie left to
-``argsort`` is ordered however the sorting kernel of that machine happens to order it, so ties are broken
-by a documented rule: the tighter cluster first (smaller mean squared distance of its members to its
-centre: the same mass in less space is the denser mode), then the lower cluster index. The public
-reference (``cluster_and_rank`` / ``rank_clusters`` in nachiket92/PGP ``models/decoders/utils.py``)
-instead ranks clusters by repeatedly merging the pair with the smallest Ward distance
-``n1 n2 / (n1 + n2) · |c1 − c2|`` and giving the smaller cluster of the pair the lowest free rank; its
-scores are ``(1 / rank) / Σ (1 / rank)``. That is ``ranking="ward"`` here, batched in torch (the reference
-runs it per sample on the CPU, on K-means centres of every third point; here on the full centres). Either
-way modes come out most likely first, and the order is a total order, so metrics and the submission keep
-it as it is.
-
-Off-lane samples (``SamplingConfig.lane_filter_dist``, off by default). The paper (§4.3) clusters every
-sampled trajectory and credits its low off-road rate to conditioning on traversals alone; the reference
-(``cluster_traj`` in nachiket92/PGP ``models/decoders/utils.py``) likewise K-means-clusters all of them
-and outputs the plain cluster means. Neither filters samples. predzoo offers it as an inference-time
-option: a sample with any point farther than ``lane_filter_dist`` metres from every lane pose of the
-input graph (the node poses the encoder read, not the evaluation's drivable-area mask) gets weight 0 in
-the K-means, so the modes and their probabilities describe the samples that stay near a lane. When fewer
-than ``lane_filter_min_keep`` of a row's samples pass (and never fewer than K), the ones nearest the lanes
-are kept instead. Why (issue 9, SUMO-town quick, quick-budget gat2 + pgp): the off-road modes are not
-made by averaging routes (the raw samples are off-road about as often as the modes, and a cluster's
-medoid no more on the road than its mean) but by samples that drift off their own traversal, even when
-decoding along the ground-truth one; the lane graph is the one input that says where that happens.
-Only in eval mode: training is the paper's.
+- **Loss** (the paper's eq. 5 and the reference's): the winner-takes-all ADE of the K cluster centres,
+  which are what minADE_K scores. Assignments are made without gradient and each centre is then the
+  differentiable mean of its members, so the winning mode's gradient reaches every sample of its
+  cluster; an empty cluster gets probability 0 and no say in the minimum.
+- **Probabilities and order** (``SamplingConfig.ranking``; the paper gives the centres no scores):
+  ``"size"``, the default, is each cluster's share of the S samples, ties broken by the tighter cluster
+  first, then the lower index, so the order is total on every machine. ``"ward"`` is the reference's
+  (nachiket92/PGP ``rank_clusters``): repeated merges of the pair of smallest Ward distance, scores
+  ``(1 / rank) / Σ (1 / rank)``, batched here and on the full centres.
+- **Off-lane samples** (``SamplingConfig.lane_filter_dist``, off by default, in neither the paper nor the
+  reference): at evaluation a sample with a point farther than that from every lane pose of the input
+  graph gets weight 0 in the K-means (keeping at least ``lane_filter_min_keep`` of a row's samples, and
+  never fewer than K). The off-road modes come from samples that drift off their own traversal, not from
+  averaging routes, and the lane graph is the one input that says where that happens. Training is the
+  paper's either way.
 """
 
 from __future__ import annotations

@@ -1,18 +1,18 @@
 """Named training budgets: how long a run trains, chosen to fit the machine and the data.
 
-``tiny`` is a smoke test; ``quick`` a first look in a few minutes on 2 CPU cores, not converged;
-``short`` (:data:`RUN_DEFAULT`, what ``predzoo run`` trains unless told otherwise: about 8 minutes on 2
-CPU cores) is half a cosine over 8 + 22 epochs, close to converged but not there: PGP still gains about
-5 % of minADE_10 after it, more than its seeds spread (``benchmarks/RESULTS.md``, "Does 30 epochs
-converge?"); it trained the first 3-seed tables (``docs/leaderboard-short/``);
-``standard`` is the leaderboard's: the same cosine over 16 + 44 epochs, chosen from learning curves on
-SUMO-town quick so that PGP's validation curves flatten, 3 seeds by default (``docs/leaderboard/``);
-``full`` is for SUMO-town full on a workstation; ``paper`` is exactly the paper's schedule, for real
-nuScenes on a GPU (appendix A.5-A.6: Adam at 1e-4, batch 32, 100 pre-training + 100 fine-tuning epochs,
-200 trajectory samples in training; 1000 at evaluation, as the reference).
+- ``tiny``: a smoke test. ``quick``: a first look in minutes on 2 CPU cores, not converged.
+- ``short`` (:data:`RUN_DEFAULT`, what ``predzoo run`` trains unless told otherwise): half a cosine over
+  8 + 22 epochs; PGP still gains a few per cent of minADE_10 after it, more than its seeds spread
+  (``results/leaderboard-short/`` holds its 3-seed tables).
+- ``standard``: the leaderboard's, the same cosine over 16 + 44 epochs, after which PGP's validation
+  curves flatten on SUMO-town quick (``results/leaderboard/``); 3 seeds by default.
+- ``full``: SUMO-town full on a workstation. ``paper``: exactly the paper's schedule, for real nuScenes on
+  a GPU (appendix A.5-A.6: Adam at 1e-4, batch 32, 100 pre-training + 100 fine-tuning epochs).
 
-The short budgets choose their own learning rate (1e-3, the reference's); the sweep behind that choice on
-SUMO-town quick is in ``benchmarks/RESULTS.md`` ("Learning rate of the quick budget").
+The short budgets use the reference's learning rate, 1e-3, which a sweep on SUMO-town quick confirmed
+(``benchmarks/RESULTS.md`` keeps the dated notes of each choice). Every budget names its trajectory
+samples (200 in training, 1,000 at evaluation, as the reference; 100 and 100 for ``tiny``): they are part
+of each run's config and so of its leaderboard key.
 """
 
 from __future__ import annotations
@@ -47,14 +47,9 @@ BUDGETS: dict[str, dict[str, Any]] = {
         "eval_samples": 1000,
         "lr": 1e-3,
     },
-    # half a cosine over 8 + 22 epochs, the first 3-seed tables' (docs/leaderboard-short/): chosen to fit
-    # that sweep in ~3 h with its last epochs at a small rate (benchmarks/RESULTS.md, "The standard
-    # budget, second choice: a cosine over 30 epochs"). On the rebuilt lane graph PGP still gains at 30
-    # epochs: 16 + 44 lowered one seed's minADE_10 by 4.7 % ("Does 30 epochs converge?"). The step
-    # decay of the tables before (10 + 30, ×0.5 every 10) left 18 of 33 seeds unsettled, 4 h 36 min.
+    # half a cosine over 8 + 22 epochs: the main job's, minutes on 2 cores
     "short": {"pretrain_epochs": 8, "finetune_epochs": 22, **_COSINE},
-    # the committed tables' (docs/leaderboard/): the same half cosine stretched over 16 + 44 epochs, after
-    # which PGP's curves flatten (benchmarks/RESULTS.md, "A sweep at 16 + 44 epochs"); 3 seeds by default
+    # the committed tables' (results/leaderboard/): the same half cosine over 16 + 44 epochs
     "standard": {"pretrain_epochs": 16, "finetune_epochs": 44, **_COSINE},
     "full": {
         "pretrain_epochs": 10,
