@@ -182,7 +182,7 @@ def _measure(
     torch.manual_seed(seed)
     model = _gat2_pgp(samples)
     if checkpoint is not None:
-        model.load_state_dict(torch.load(checkpoint, map_location="cpu", weights_only=False)["model"])
+        model.load_state_dict(torch.load(checkpoint, map_location="cpu", weights_only=True)["model"])
     model = model.to(dev)
     batch = batch.to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)

@@ -11,9 +11,12 @@ import importlib
 import os
 import shlex
 import sys
+import warnings
 from collections.abc import Sequence
+from typing import Any
 
 from rich.console import Console
+from rich.markup import escape
 
 from predzoo import __version__
 from predzoo.errors import PredzooError
@@ -25,6 +28,7 @@ COMMAND_MODULES = (
     "predzoo.commands.run",
     "predzoo.commands.evaluate",
     "predzoo.commands.leaderboard",
+    "predzoo.commands.checkpoint",
 )
 
 err_console = Console(stderr=True)
@@ -60,16 +64,50 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    if not _debug(args):
+        warnings.showwarning = _show_warning
     try:
         return int(args.func(args) or 0)
     except (PredzooError, OSError) as exc:
         if _debug(args):
             raise
-        err_console.print(f"[bold red]error:[/] {_message(exc)}", soft_wrap=True, highlight=False)
+        err_console.print(f"[bold red]error:[/] {escape(_message(exc))}", soft_wrap=True, highlight=False)
         return 1
     except KeyboardInterrupt:
-        err_console.print("[yellow]interrupted[/]; finished work is kept, rerun to resume")
+        err_console.print(
+            f"[yellow]interrupted[/]; finished work is kept, resume with: {escape(resume_command(args))}",
+            soft_wrap=True,
+            highlight=False,
+        )
         return 130
+
+
+def resume_command(args: argparse.Namespace) -> str:
+    """The command that continues an interrupted one: the same command, with ``--resume`` where the
+    command has that flag (``run``, ``train``), since a plain rerun of those refuses to overwrite."""
+    line = args.command_line
+    if hasattr(args, "resume") and not args.resume:
+        line = f"{line} --resume"
+    return line
+
+
+def _show_warning(
+    message: Warning | str,
+    category: type[Warning],
+    filename: str,
+    lineno: int,
+    file: Any = None,
+    line: Any = None,
+) -> None:
+    """predzoo's own warnings (a plugin that failed to load, a clash of names) as one line on stderr;
+    everything else as Python prints it."""
+    if category.__module__.startswith("predzoo"):
+        err_console.print(f"[yellow]warning:[/] {escape(str(message))}", soft_wrap=True, highlight=False)
+    else:
+        _python_show_warning(message, category, filename, lineno, file, line)
+
+
+_python_show_warning = warnings.showwarning
 
 
 def _message(exc: BaseException) -> str:

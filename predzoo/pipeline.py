@@ -117,6 +117,7 @@ def score_run(
     """
     from predzoo.checkpoints import load_model
     from predzoo.data.dataset import CacheDataset
+    from predzoo.evaluation.metrics import json_metrics
     from predzoo.evaluation.per_target import PER_TARGET, save_per_target
     from predzoo.evaluation.scoring import score
     from predzoo.plots import plot_first_samples
@@ -142,8 +143,8 @@ def score_run(
     (run_dir / "metrics.json").write_text(
         json.dumps(
             {
-                "metrics": metrics,
-                "constant_velocity": baseline,
+                "metrics": json_metrics(metrics),
+                "constant_velocity": json_metrics(baseline),
                 "best_epoch": ckpt["best_epoch"],
                 "run": ckpt["run"],
                 "model": ckpt["model_description"],
@@ -152,6 +153,7 @@ def score_run(
                 "samples": len(dataset),
             },
             indent=1,
+            allow_nan=False,
         )
     )
     return metrics, baseline

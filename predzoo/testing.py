@@ -33,75 +33,25 @@ def random_scene_sample(
     """A lane tree of ``depth`` levels (each node fans out into ``branching`` children) starting at the
     target, with a parallel neighbour of the root joined by proximal edges, and a future that follows
     one random root-to-leaf path."""
-    lengths: list[int] = []
-    poses: list[np.ndarray] = []
-    succ: list[tuple[int, int]] = []
-
-    def add_node(start: np.ndarray, yaw: float) -> int:
-        k = int(rng.integers(node_poses // 2, node_poses + 1))
-        s = np.arange(k, dtype=np.float64)
-        xy = start + np.stack([np.cos(yaw) * s, np.sin(yaw) * s], axis=1)
-        feats = np.zeros((k, 5), np.float32)
-        feats[:, :2] = xy
-        feats[:, 2] = yaw
-        feats[:, 3] = (rng.random() < 0.2) * (s >= k - 2)
-        feats[:, 4] = (rng.random() < 0.2) * (s < 3)
-        poses.append(feats)
-        lengths.append(k)
-        return len(lengths) - 1
-
-    root = add_node(np.array([0.0, -2.0]), np.pi / 2)
-    frontier = [(root, np.pi / 2)]
-    leaves_paths: list[list[int]] = []
-    paths = {root: [root]}
-    for _level in range(depth - 1):
-        nxt = []
-        for node, yaw in frontier:
-            end = poses[node][-1, :2].astype(np.float64)
-            for _ in range(branching):
-                child_yaw = yaw + rng.uniform(-0.6, 0.6)
-                child = add_node(end + np.array([np.cos(child_yaw), np.sin(child_yaw)]), child_yaw)
-                succ.append((node, child))
-                paths[child] = [*paths[node], child]
-                nxt.append((child, child_yaw))
-        frontier = nxt
-    leaves_paths = [paths[n] for n, _ in frontier]
-    neighbour = add_node(np.array([-3.5, -2.0]), np.pi / 2)
+    tree = _LaneTree(rng, node_poses)
+    root = tree.add_node(np.array([0.0, -2.0]), np.pi / 2)
+    leaves_paths = tree.grow(root, depth, branching)
+    neighbour = tree.add_node(np.array([-3.5, -2.0]), np.pi / 2)
     prox = [(root, neighbour), (neighbour, root)]
 
-    node_poses_arr = np.concatenate(poses).astype(np.float32)
+    node_poses_arr = np.concatenate(tree.poses).astype(np.float32)
     route = leaves_paths[int(rng.integers(len(leaves_paths)))]
-    route_xy = np.concatenate([poses[i][:, :2] for i in route]).astype(np.float64)
+    route_xy = np.concatenate([tree.poses[i][:, :2] for i in route]).astype(np.float64)
     speed = rng.uniform(2.0, 10.0)
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(route_xy, axis=0), axis=1))])
-    at = np.clip(speed * 0.5 * np.arange(1, future_steps + 1) + 2.0, 0, arc[-1])
-    future = np.stack([np.interp(at, arc, route_xy[:, 0]), np.interp(at, arc, route_xy[:, 1])], 1)
-
+    future = _future_along(route_xy, speed, future_steps)
     hist = np.zeros((past_steps, 5), np.float32)
     hist[:, 1] = -speed * 0.5 * np.arange(past_steps - 1, -1, -1)
     hist[:, 2] = speed
     hist_mask = np.ones(past_steps, bool)
+    agent_hist, agent_mask = _agent_histories(rng, num_agents, past_steps)
+    pairs = _agent_node_pairs(node_poses_arr[:, :2], tree.lengths, agent_hist)
 
-    agent_hist = np.zeros((num_agents, past_steps, 6), np.float32)
-    agent_hist[:, :, :2] = rng.uniform(-15, 30, (num_agents, 1, 2)) + rng.normal(
-        0, 0.5, (num_agents, past_steps, 2)
-    )
-    agent_hist[:, :, 2] = rng.uniform(0, 8, (num_agents, 1))
-    agent_hist[:, :, 5] = (rng.random((num_agents, 1)) < 0.3).astype(np.float32)
-    agent_mask = np.ones((num_agents, past_steps), bool)
-    if num_agents:
-        agent_mask[0, : int(rng.integers(0, past_steps))] = False
-        agent_hist[~agent_mask] = 0.0
-
-    offsets = np.concatenate([[0], np.cumsum(lengths)])
-    node_xy = node_poses_arr[:, :2]
-    pairs = []
-    for a in range(num_agents):
-        d = np.linalg.norm(node_xy - agent_hist[a, -1, :2], axis=1)
-        per_node = np.minimum.reduceat(d, offsets[:-1])
-        pairs.extend((int(k), a) for k in np.flatnonzero(per_node <= 10.0))
-
-    gt_edges = [(u, v) for u, v in succ if u in route and v in route]
+    gt_edges = [(u, v) for u, v in tree.succ if u in route and v in route]
     gt_edges.append((route[-1], END))
     return SceneSample(
         instance_token=f"inst{rng.integers(1 << 30):08x}",
@@ -113,8 +63,8 @@ def random_scene_sample(
         agent_hist=agent_hist,
         agent_hist_mask=agent_mask,
         node_poses=node_poses_arr,
-        node_lengths=np.asarray(lengths, np.int64),
-        succ_edges=np.asarray(succ, np.int64).reshape(-1, 2),
+        node_lengths=np.asarray(tree.lengths, np.int64),
+        succ_edges=np.asarray(tree.succ, np.int64).reshape(-1, 2),
         prox_edges=np.asarray(prox, np.int64).reshape(-1, 2),
         agent_node_pairs=np.asarray(pairs, np.int64).reshape(-1, 2),
         start_nodes=np.asarray([root], np.int64),
@@ -122,6 +72,85 @@ def random_scene_sample(
         gt_node_seq=np.asarray(route, np.int64),
         gt_edges=np.asarray(gt_edges, np.int64).reshape(-1, 2),
     )
+
+
+class _LaneTree:
+    """Straight lane nodes of random length, and the successor edges between them."""
+
+    def __init__(self, rng: np.random.Generator, node_poses: int) -> None:
+        self.rng = rng
+        self.node_poses = node_poses
+        self.lengths: list[int] = []
+        self.poses: list[np.ndarray] = []
+        self.succ: list[tuple[int, int]] = []
+
+    def add_node(self, start: np.ndarray, yaw: float) -> int:
+        """A node from ``start`` heading ``yaw``, 1 m between poses, sometimes on a stop line or crossing."""
+        k = int(self.rng.integers(self.node_poses // 2, self.node_poses + 1))
+        s = np.arange(k, dtype=np.float64)
+        xy = start + np.stack([np.cos(yaw) * s, np.sin(yaw) * s], axis=1)
+        feats = np.zeros((k, 5), np.float32)
+        feats[:, :2] = xy
+        feats[:, 2] = yaw
+        feats[:, 3] = (self.rng.random() < 0.2) * (s >= k - 2)
+        feats[:, 4] = (self.rng.random() < 0.2) * (s < 3)
+        self.poses.append(feats)
+        self.lengths.append(k)
+        return len(self.lengths) - 1
+
+    def grow(self, root: int, depth: int, branching: int) -> list[list[int]]:
+        """Fan out from ``root`` level by level; returns every root-to-leaf path."""
+        frontier = [(root, np.pi / 2)]
+        paths = {root: [root]}
+        for _level in range(depth - 1):
+            nxt = []
+            for node, yaw in frontier:
+                end = self.poses[node][-1, :2].astype(np.float64)
+                for _ in range(branching):
+                    child_yaw = yaw + self.rng.uniform(-0.6, 0.6)
+                    child = self.add_node(end + np.array([np.cos(child_yaw), np.sin(child_yaw)]), child_yaw)
+                    self.succ.append((node, child))
+                    paths[child] = [*paths[node], child]
+                    nxt.append((child, child_yaw))
+            frontier = nxt
+        return [paths[n] for n, _ in frontier]
+
+
+def _future_along(route_xy: np.ndarray, speed: float, future_steps: int) -> np.ndarray:
+    """Positions at 2 Hz along the route at constant ``speed``, from 2 m ahead, stopping at its end."""
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(route_xy, axis=0), axis=1))])
+    at = np.clip(speed * 0.5 * np.arange(1, future_steps + 1) + 2.0, 0, arc[-1])
+    return np.stack([np.interp(at, arc, route_xy[:, 0]), np.interp(at, arc, route_xy[:, 1])], 1)
+
+
+def _agent_histories(
+    rng: np.random.Generator, num_agents: int, past_steps: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Agents scattered around the target, jittering in place; the first one appears part-way through."""
+    agent_hist = np.zeros((num_agents, past_steps, 6), np.float32)
+    agent_hist[:, :, :2] = rng.uniform(-15, 30, (num_agents, 1, 2)) + rng.normal(
+        0, 0.5, (num_agents, past_steps, 2)
+    )
+    agent_hist[:, :, 2] = rng.uniform(0, 8, (num_agents, 1))
+    agent_hist[:, :, 5] = (rng.random((num_agents, 1)) < 0.3).astype(np.float32)
+    agent_mask = np.ones((num_agents, past_steps), bool)
+    if num_agents:
+        agent_mask[0, : int(rng.integers(0, past_steps))] = False
+        agent_hist[~agent_mask] = 0.0
+    return agent_hist, agent_mask
+
+
+def _agent_node_pairs(
+    node_xy: np.ndarray, lengths: list[int], agent_hist: np.ndarray
+) -> list[tuple[int, int]]:
+    """(node, agent) for every node with a pose within 10 m of the agent's last position."""
+    offsets = np.concatenate([[0], np.cumsum(lengths)])
+    pairs = []
+    for a in range(agent_hist.shape[0]):
+        d = np.linalg.norm(node_xy - agent_hist[a, -1, :2], axis=1)
+        per_node = np.minimum.reduceat(d, offsets[:-1])
+        pairs.extend((int(k), a) for k in np.flatnonzero(per_node <= 10.0))
+    return pairs
 
 
 def random_batch_samples(seed: int, size: int, **kwargs) -> list[SceneSample]:

@@ -93,11 +93,12 @@ def synth_progress(bar: Progress, task: int):
 
 def run_prepare(args: argparse.Namespace) -> int:
     from predzoo.commands.checks import check_dataset, check_split
-    from predzoo.data.cache import prepare
+    from predzoo.data.cache import check_cache_folder, prepare
     from predzoo.registry import get_dataset_cls, open_dataset
 
     check_dataset(args.dataset)
     check_split(args.dataset, args.split)
+    check_cache_folder(args.out)  # prepare checks again under its lock; this is before any progress bar
     config = get_dataset_cls(args.dataset).default_scene()
     if args.config:
         config = SceneConfig.from_dict({**config.to_dict(), **json.loads(args.config.read_text())})
@@ -113,6 +114,7 @@ def run_prepare(args: argparse.Namespace) -> int:
             limit=args.limit,
             progress=lambda done, total: bar.update(task, completed=done, total=total),
             release=True,
+            on_wait=lambda message: bar.console.print(f"[yellow]{message}[/]", highlight=False),
         )
     table = Table(title=f"cache {summary.out}", show_header=False)
     table.add_row("samples written", f"{summary.written:,}")
@@ -148,6 +150,11 @@ def describe_notes(notes: dict[str, int]) -> list[tuple[str, str]]:
         rows.append(
             (f"{who} motion states filled with 0", f"{filled:,} of {total:,} ({filled / total:.1%}): {parts}")
         )
+    for who in ("target", "agent"):
+        key = f"{who}_poses_masked_non_finite"
+        if notes.get(key):
+            used.add(key)
+            rows.append((f"{who} history poses masked", f"{notes[key]:,} (non-finite in the tables)"))
     rows += [(f"note: {k}", f"{v:,}") for k, v in sorted(notes.items()) if k not in used]
     return rows
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
@@ -103,7 +104,7 @@ def evaluate_command(args: argparse.Namespace) -> int:
     from predzoo.checkpoints import load_model
     from predzoo.data.cache import read_manifest
     from predzoo.data.dataset import CacheDataset
-    from predzoo.evaluation.metrics import format_table
+    from predzoo.evaluation.metrics import format_table, json_metrics
     from predzoo.evaluation.scoring import score
     from predzoo.pipeline import DataSource, scoring_maps
 
@@ -133,14 +134,26 @@ def evaluate_command(args: argparse.Namespace) -> int:
             baseline=False,
             progress=lambda done, total: bar.update(task, completed=done),
         ).metrics
+    broken = [name for name, value in metrics.items() if not _finite(value)]
+    if broken:
+        err_console.print(
+            f"not finite: {', '.join(broken)} (the model predicted non-finite coordinates; they count as"
+            " infinitely far, misses and off-road)",
+            soft_wrap=True,
+            highlight=False,
+        )
     if args.json:
-        print(json.dumps(metrics, indent=1))
+        print(json.dumps(json_metrics(metrics), indent=1, allow_nan=False))
     else:
         from predzoo.commands.run import dataset_table_metrics
 
         columns = dataset_table_metrics(name)
         console.print(format_table({str(args.run): metrics}, columns), soft_wrap=True, highlight=False)
     return 0
+
+
+def _finite(value: object) -> bool:
+    return not isinstance(value, (int, float)) or math.isfinite(value)
 
 
 def _advancing(pairs: Iterable[Any], bar: Any, task: Any) -> Iterator[Any]:

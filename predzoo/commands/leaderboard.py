@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rich.console import Console
 from rich.markdown import Markdown
@@ -35,6 +35,9 @@ from predzoo.commands.checks import check_dataroot_folder, check_leaderboard_arg
 from predzoo.commands.data import progress_bar
 from predzoo.commands.run import add_sample_flags, sample_counts
 from predzoo.errors import PredzooError
+
+if TYPE_CHECKING:
+    from predzoo.leaderboard import Plan
 
 console = Console()
 
@@ -49,6 +52,40 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    _add_sweep_flags(p)
+    _add_executor_flags(p)
+    p.add_argument(
+        "--out", type=Path, default=Path("leaderboard"), help="output folder (default leaderboard/)"
+    )
+    p.add_argument(
+        "--merge",
+        type=Path,
+        nargs="+",
+        default=None,
+        metavar="DIR",
+        help="join the outputs of several shards into --out and write the tables (trains nothing)",
+    )
+    _add_data_flags(p)
+    p.add_argument(
+        "--registry",
+        type=Path,
+        default=None,
+        help="registry.toml to read (default: $PREDZOO_REGISTRY, ./registry.toml)",
+    )
+    p.add_argument("--device", default="cpu", help="torch device of every run (cpu, cuda)")
+    p.add_argument("--workers", type=int, default=2, help="processes for cache preparation")
+    p.add_argument(
+        "--dry-run", action="store_true", help="list the runs (and which are finished), train nothing"
+    )
+    g = p.add_argument_group("overrides of the budget (RunConfig fields)")
+    for name in OVERRIDES:
+        g.add_argument(f"--{name.replace('_', '-')}", type=int, default=None, dest=name)
+    add_sample_flags(g)
+    p.set_defaults(func=leaderboard_command)
+
+
+def _add_sweep_flags(p: argparse.ArgumentParser) -> None:
+    """What the sweep trains: its tables, data preset, budget and seeds."""
     p.add_argument(
         "--tables",
         default="all",
@@ -71,6 +108,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "interval, and comparisons decide only with 2 or more",
     )
     p.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
+
+
+def _add_executor_flags(p: argparse.ArgumentParser) -> None:
+    """Where and how many runs train at once, and which shard of them this command takes."""
     p.add_argument(
         "--jobs",
         type=int,
@@ -103,17 +144,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default="1/1",
         help="run only shard i of n (i/n) of the runs, or auto: the SLURM array task's; see --merge",
     )
-    p.add_argument(
-        "--out", type=Path, default=Path("leaderboard"), help="output folder (default leaderboard/)"
-    )
-    p.add_argument(
-        "--merge",
-        type=Path,
-        nargs="+",
-        default=None,
-        metavar="DIR",
-        help="join the outputs of several shards into --out and write the tables (trains nothing)",
-    )
+
+
+def _add_data_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dataroot", type=Path, default=None, help="the dataset's dataroot (default: SUMO-town)")
     p.add_argument(
         "--dataset",
@@ -126,22 +159,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default="train,train_val,val",
         help="train, model-selection and test splits, comma-separated (default train,train_val,val)",
     )
-    p.add_argument(
-        "--registry",
-        type=Path,
-        default=None,
-        help="registry.toml to read (default: $PREDZOO_REGISTRY, ./registry.toml)",
-    )
-    p.add_argument("--device", default="cpu", help="torch device of every run (cpu, cuda)")
-    p.add_argument("--workers", type=int, default=2, help="processes for cache preparation")
-    p.add_argument(
-        "--dry-run", action="store_true", help="list the runs (and which are finished), train nothing"
-    )
-    g = p.add_argument_group("overrides of the budget (RunConfig fields)")
-    for name in OVERRIDES:
-        g.add_argument(f"--{name.replace('_', '-')}", type=int, default=None, dest=name)
-    add_sample_flags(g)
-    p.set_defaults(func=leaderboard_command)
 
 
 def _source(args: argparse.Namespace) -> tuple[Any, str | None]:
@@ -204,24 +221,51 @@ def _summary(out: Path, records: list[Any], written: dict[str, Path]) -> int:
 
 
 def leaderboard_command(args: argparse.Namespace) -> int:
-    from predzoo.leaderboard import (
-        DataSpec,
-        Runner,
-        build_plan,
-        merge,
-        parse_shard,
-        prepare_caches,
-        write_report,
-    )
-    from predzoo.leaderboard.runner import read_finished
+    from predzoo.leaderboard import Runner, write_report
     from predzoo.leaderboard.view import LeaderboardView
 
     if args.merge:
-        plan, records, shards = merge(args.merge)
+        return _merge_command(args)
+    plan, shard = _plan(args)
+    if args.dry_run:
+        _list_runs(plan, shard, args.out)
+        return 0
+    caches = _prepare_caches(plan, args.workers)
+    executor, jobs = _executor(args)
+    runner = Runner(
+        plan, args.out, caches, jobs=jobs, shard=shard, cpus_per_run=args.cpus_per_run, executor=executor
+    )
+    view = LeaderboardView(runner.records, console=console)
+    runner.on_change = view.changed
+    try:
+        with view:
+            runner.run()
+    finally:
         written = write_report(
-            plan, records, args.out, shards, commands=_commands(args), machines=_machines(args)
+            plan,
+            runner.records,
+            args.out,
+            [args.shard],
+            commands=_commands(args),
+            machines=_machines(args),
         )
-        return _summary(args.out, records, written)
+    return _summary(args.out, runner.records, written)
+
+
+def _merge_command(args: argparse.Namespace) -> int:
+    """``--merge``: join the shards' outputs and write the report; trains nothing."""
+    from predzoo.leaderboard import merge, write_report
+
+    plan, records, shards = merge(args.merge)
+    written = write_report(
+        plan, records, args.out, shards, commands=_commands(args), machines=_machines(args)
+    )
+    return _summary(args.out, records, written)
+
+
+def _plan(args: argparse.Namespace) -> tuple[Plan, tuple[int, int]]:
+    """The checked arguments as a plan, with this command's shard; SUMO-town is built here if needed."""
+    from predzoo.leaderboard import DataSpec, build_plan, parse_shard
 
     check_training_args(args)
     if args.seeds is None:
@@ -244,20 +288,30 @@ def leaderboard_command(args: argparse.Namespace) -> int:
         registry=args.registry,
         device=args.device,
     )
-    if args.dry_run:
-        mine = {r.key for r in plan.shard(*shard)}
-        for run in plan.runs:
-            state = (
-                "cannot be built: " + run.error
-                if run.error
-                else "other shard"
-                if run.key not in mine
-                else "finished"
-                if read_finished(run, args.out / "runs" / run.folder)
-                else "to train"
-            )
-            console.print(f"{run.name:40s} {run.key}  {state}", highlight=False, soft_wrap=True)
-        return 0
+    return plan, shard
+
+
+def _list_runs(plan: Plan, shard: tuple[int, int], out: Path) -> None:
+    """``--dry-run``: each run with its key and what would become of it."""
+    from predzoo.leaderboard.runner import read_finished
+
+    mine = {r.key for r in plan.shard(*shard)}
+    for run in plan.runs:
+        state = (
+            "cannot be built: " + run.error
+            if run.error
+            else "other shard"
+            if run.key not in mine
+            else "finished"
+            if read_finished(run, out / "runs" / run.folder)
+            else "to train"
+        )
+        console.print(f"{run.name:40s} {run.key}  {state}", highlight=False, soft_wrap=True)
+
+
+def _prepare_caches(plan: Plan, workers: int) -> dict[str, Path]:
+    """The plan's caches, built where missing, with a progress bar per split."""
+    from predzoo.leaderboard import prepare_caches
 
     with progress_bar() as bar:
         tasks: dict[str, Any] = {}
@@ -267,32 +321,18 @@ def leaderboard_command(args: argparse.Namespace) -> int:
                 tasks[split] = bar.add_task(f"cache {split}", total=None)
             bar.update(tasks[split], completed=done, total=total)
 
-        caches = prepare_caches(plan.data, workers=args.workers, progress=progress)
-    executor, jobs = None, args.jobs or 1
-    if args.executor == "ray":
-        from predzoo.leaderboard.ray_executor import RayExecutor
+        return prepare_caches(plan.data, workers=workers, progress=progress)
 
-        executor = RayExecutor(
-            args.ray_address, cpus_per_run=args.cpus_per_run, gpus_per_run=args.gpus_per_run
-        )
-        if args.jobs is None:
-            executor.open()
-            jobs = executor.capacity()
-    runner = Runner(
-        plan, args.out, caches, jobs=jobs, shard=shard, cpus_per_run=args.cpus_per_run, executor=executor
-    )
-    view = LeaderboardView(runner.records, console=console)
-    runner.on_change = view.changed
-    try:
-        with view:
-            runner.run()
-    finally:
-        written = write_report(
-            plan,
-            runner.records,
-            args.out,
-            [args.shard],
-            commands=_commands(args),
-            machines=_machines(args),
-        )
-    return _summary(args.out, runner.records, written)
+
+def _executor(args: argparse.Namespace) -> tuple[Any, int]:
+    """The Ray executor for ``--executor ray`` (None: the process pool), and how many runs train at once."""
+    if args.executor != "ray":
+        return None, args.jobs or 1
+    from predzoo.leaderboard.ray_executor import RayExecutor
+
+    executor = RayExecutor(args.ray_address, cpus_per_run=args.cpus_per_run, gpus_per_run=args.gpus_per_run)
+    jobs = args.jobs or 1
+    if args.jobs is None:
+        executor.open()
+        jobs = executor.capacity()
+    return executor, jobs

@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import warnings
 from typing import Any
 
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
-from predzoo.registry import get_plugin_manager, list_components
+from predzoo.registry import catalog, get_plugin_manager, list_components
+from predzoo.registry.plugin_manager import PluginWarning
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -30,8 +33,14 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def component_rows() -> list[dict[str, Any]]:
-    """One dict per component (and per plugin that failed to load), sorted by kind, then name."""
-    pm = get_plugin_manager(strict=False)
+    """One dict per component, per component set aside by a name clash (``status`` ``clash``) and per
+    plugin that failed (``status`` ``failed``), sorted by kind, then name; failures last."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PluginWarning)  # each problem is a row of the listing instead
+        cat = catalog(get_plugin_manager())
+    listed = [(c, "ok", None) for c in list_components(pm=get_plugin_manager())]
+    listed += [(clash.component, "clash", clash.message) for clash in cat.clashes]
+    listed.sort(key=lambda item: (item[0].kind, item[0].name, item[1] != "ok"))
     rows = [
         {
             "name": c.name,
@@ -42,9 +51,10 @@ def component_rows() -> list[dict[str, Any]]:
             "class": c.cls.__qualname__,
             "plugin": c.plugin.name,
             "builtin": c.plugin.builtin,
-            "error": None,
+            "status": status,
+            "error": error,
         }
-        for c in list_components(pm=pm)
+        for c, status, error in listed
     ]
     rows += [
         {
@@ -56,9 +66,10 @@ def component_rows() -> list[dict[str, Any]]:
             "class": None,
             "plugin": f.name,
             "builtin": f.builtin,
+            "status": "failed",
             "error": f.error,
         }
-        for f in pm.failures
+        for f in cat.problems
     ]
     return rows
 
@@ -112,13 +123,13 @@ def run(args: argparse.Namespace) -> int:
     for column in ("Name", "Kind", "Distribution", "Version", "Module"):
         table.add_column(column)
     for r in rows:
-        if r["error"]:
-            table.add_row(
-                r["name"], "failed", r["distribution"] or "", r["version"] or "", r["error"], style="red"
-            )
+        kind = r["kind"].replace("_", " ")
+        where = (r["distribution"] or "", r["version"] or "")
+        if r["status"] == "ok":
+            table.add_row(r["name"], kind, *where, r["module"])
         else:
-            kind = r["kind"].replace("_", " ")
-            table.add_row(r["name"], kind, r["distribution"] or "", r["version"] or "", r["module"])
+            kind = kind if r["status"] == "failed" else f"{kind} (clash)"
+            table.add_row(r["name"], kind, *where, escape(r["error"] or ""), style="red")
     console.print(table)
     if params:
         decoders = list(next(iter(params.values())))

@@ -180,16 +180,17 @@ class TrainingView:
 
 
 def train_command(args: argparse.Namespace) -> int:
-    from predzoo.training.trainer import init_distributed, train
+    from predzoo.training.trainer import check_run_folder, init_distributed, train
 
     check_training_args(args)
     check_model(args.encoder, args.decoder)
-    distributed = init_distributed()
     run = run_config_from_args(args)
+    distributed = init_distributed()
     import torch.distributed as dist
 
     rank = dist.get_rank() if distributed else 0
     if rank == 0:
+        check_run_folder(args.out, run)  # rank 0 alone writes; torchrun stops the others if it refuses
         with progress_bar() as bar:
             result = train(
                 run,
@@ -213,13 +214,16 @@ def train_command(args: argparse.Namespace) -> int:
 def run_command(args: argparse.Namespace) -> int:
     from predzoo import pipeline
     from predzoo.evaluation.metrics import format_table
-    from predzoo.training.trainer import train
+    from predzoo.training.trainer import check_run_folder, train
 
     check_training_args(args)
     check_model(args.encoder, args.decoder)
     check_dataroot_folder(args.dataroot)
     if len(args.splits.split(",")) != 3:
         raise PredzooError(f"--splits needs three comma-separated split names, got {args.splits!r}")
+    for k in range(args.seeds):  # every seed's folder, before any simulation or cache
+        run = run_config_from_args(args, seed=args.seed + k)
+        check_run_folder(run_folder(args.out, run), run)
     with progress_bar() as bar:
         if args.dataroot is None:
             task = bar.add_task("SUMO-town", total=100)
@@ -243,7 +247,7 @@ def run_command(args: argparse.Namespace) -> int:
         run_dirs = []
         for k in range(args.seeds):
             run = run_config_from_args(args, seed=args.seed + k)
-            run_dir = args.out / f"{run.encoder}-{run.decoder}-seed{run.seed}"
+            run_dir = run_folder(args.out, run)
             if (run_dir / "metrics.json").is_file() and not args.resume:
                 raise PredzooError(
                     f"{run_dir} already holds a finished run; pass --resume to reuse it, or pick --out"
@@ -280,6 +284,11 @@ def run_command(args: argparse.Namespace) -> int:
         (args.out / f"{args.encoder}-{args.decoder}-seeds.json").write_text(json.dumps(results, indent=1))
     console.print(f"outputs: {', '.join(str(d) for d in run_dirs)}")
     return 0
+
+
+def run_folder(out: Path, run: RunConfig) -> Path:
+    """The folder under ``run --out`` that trains ``run``."""
+    return out / f"{run.encoder}-{run.decoder}-seed{run.seed}"
 
 
 def dataset_table_metrics(dataset: str) -> tuple[str, ...] | None:

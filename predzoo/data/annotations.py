@@ -14,9 +14,12 @@ tables can be released after indexing and forked workers share these pages witho
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-from nuscenes.nuscenes import NuScenes
+
+if TYPE_CHECKING:
+    from nuscenes.nuscenes import NuScenes
 
 UNKNOWN, VEHICLE, PEDESTRIAN = 0, 1, 2
 #: why an annotation's motion state (speed, acceleration, yaw rate) is undefined, in ``motion_gap``:

@@ -107,82 +107,120 @@ def collate(samples: Sequence[SceneSample], max_poses: int = 20) -> Batch:
     """
     if not samples:
         raise ValueError("collate() needs at least one sample")
-    b = len(samples)
-    t = samples[0].target_hist.shape[0]
-    f = samples[0].target_future.shape[0]
-    a_max = max(1, max(s.num_agents for s in samples))
-    n_max = max(1, max(s.num_nodes for s in samples))
-    l_max = max(1, max((int(s.node_lengths.max()) if s.num_nodes else 0) for s in samples))
-    if l_max > max_poses:
-        max_poses = l_max
-    g_max = max(1, max(s.gt_node_seq.shape[0] for s in samples))
-
-    target_hist = np.zeros((b, t, 5), np.float32)
-    target_hist_mask = np.zeros((b, t), bool)
-    agent_hist = np.zeros((b, a_max, t, 6), np.float32)
-    agent_hist_mask = np.zeros((b, a_max, t), bool)
-    node_feats = np.zeros((b, n_max, l_max, 5), np.float32)
-    node_pose_mask = np.zeros((b, n_max, l_max), bool)
-    agent_node_mask = np.zeros((b, n_max, a_max), bool)
-    start_node_mask = np.zeros((b, n_max), bool)
-    target_future = np.zeros((b, f, 2), np.float32)
-    gt_node_seq = np.full((b, g_max), -1, np.int64)
-    origin = np.zeros((b, 3), np.float64)
-    edges, types, gt_edges = [], [], []
-
+    padded = _Padded.allocate(samples, max_poses)
     for i, s in enumerate(samples):
-        target_hist[i] = s.target_hist
-        target_hist_mask[i] = s.target_hist_mask
+        padded.fill(i, s)
+    edge_index, edge_type = _flat_edges(samples, padded.node_feats.shape[1])
+    gt = _batched_gt_edges(samples)
+    return Batch(
+        target_hist=torch.from_numpy(padded.target_hist),
+        target_hist_mask=torch.from_numpy(padded.target_hist_mask),
+        agent_hist=torch.from_numpy(padded.agent_hist),
+        agent_hist_mask=torch.from_numpy(padded.agent_hist_mask),
+        agent_mask=torch.from_numpy(padded.agent_hist_mask.any(-1)),
+        node_feats=torch.from_numpy(padded.node_feats),
+        node_pose_mask=torch.from_numpy(padded.node_pose_mask),
+        node_mask=torch.from_numpy(padded.node_pose_mask.any(-1)),
+        edge_index=torch.from_numpy(np.ascontiguousarray(edge_index)),
+        edge_type=torch.from_numpy(edge_type),
+        agent_node_mask=torch.from_numpy(padded.agent_node_mask),
+        start_node_mask=torch.from_numpy(padded.start_node_mask),
+        target_future=torch.from_numpy(padded.target_future),
+        gt_node_seq=torch.from_numpy(padded.gt_node_seq),
+        gt_edges=torch.from_numpy(gt),
+        origin=torch.from_numpy(padded.origin),
+        tokens=[s.token for s in samples],
+        map_names=[s.map_name for s in samples],
+    )
+
+
+@dataclass
+class _Padded:
+    """The batch's per-sample arrays, padded with zeros (−1 for ``gt_node_seq``), before they become tensors."""
+
+    target_hist: np.ndarray
+    target_hist_mask: np.ndarray
+    agent_hist: np.ndarray
+    agent_hist_mask: np.ndarray
+    node_feats: np.ndarray
+    node_pose_mask: np.ndarray
+    agent_node_mask: np.ndarray
+    start_node_mask: np.ndarray
+    target_future: np.ndarray
+    gt_node_seq: np.ndarray
+    origin: np.ndarray
+
+    @classmethod
+    def allocate(cls, samples: Sequence[SceneSample], max_poses: int) -> _Padded:
+        """Empty arrays sized to the batch's largest agent, node, pose and ground-truth sequence counts."""
+        b = len(samples)
+        t = samples[0].target_hist.shape[0]
+        f = samples[0].target_future.shape[0]
+        a_max = max(1, max(s.num_agents for s in samples))
+        n_max = max(1, max(s.num_nodes for s in samples))
+        l_max = max(1, max((int(s.node_lengths.max()) if s.num_nodes else 0) for s in samples))
+        if l_max > max_poses:
+            max_poses = l_max
+        g_max = max(1, max(s.gt_node_seq.shape[0] for s in samples))
+        return cls(
+            target_hist=np.zeros((b, t, 5), np.float32),
+            target_hist_mask=np.zeros((b, t), bool),
+            agent_hist=np.zeros((b, a_max, t, 6), np.float32),
+            agent_hist_mask=np.zeros((b, a_max, t), bool),
+            node_feats=np.zeros((b, n_max, l_max, 5), np.float32),
+            node_pose_mask=np.zeros((b, n_max, l_max), bool),
+            agent_node_mask=np.zeros((b, n_max, a_max), bool),
+            start_node_mask=np.zeros((b, n_max), bool),
+            target_future=np.zeros((b, f, 2), np.float32),
+            gt_node_seq=np.full((b, g_max), -1, np.int64),
+            origin=np.zeros((b, 3), np.float64),
+        )
+
+    def fill(self, i: int, s: SceneSample) -> None:
+        """Copy sample ``s`` into row ``i``; lane yaw becomes relative to the target's heading."""
+        self.target_hist[i] = s.target_hist
+        self.target_hist_mask[i] = s.target_hist_mask
         a, n = s.num_agents, s.num_nodes
-        agent_hist[i, :a] = s.agent_hist
-        agent_hist_mask[i, :a] = s.agent_hist_mask
+        self.agent_hist[i, :a] = s.agent_hist
+        self.agent_hist_mask[i, :a] = s.agent_hist_mask
         if n:
             # scatter the ragged poses into (n, l_max) slots in one vectorised step
             lengths = s.node_lengths
             node_of_pose = np.repeat(np.arange(n), lengths)
             pose_in_node = np.arange(lengths.sum()) - np.repeat(s.node_offsets()[:-1], lengths)
-            node_feats[i, node_of_pose, pose_in_node] = s.node_poses
-            node_feats[i, node_of_pose, pose_in_node, 2] = wrap_angle(s.node_poses[:, 2] - np.pi / 2)
-            node_pose_mask[i, node_of_pose, pose_in_node] = True
+            self.node_feats[i, node_of_pose, pose_in_node] = s.node_poses
+            self.node_feats[i, node_of_pose, pose_in_node, 2] = wrap_angle(s.node_poses[:, 2] - np.pi / 2)
+            self.node_pose_mask[i, node_of_pose, pose_in_node] = True
         if s.agent_node_pairs.size:
-            agent_node_mask[i, s.agent_node_pairs[:, 0], s.agent_node_pairs[:, 1]] = True
-        start_node_mask[i, s.start_nodes] = True
-        target_future[i] = s.target_future
-        gt_node_seq[i, : s.gt_node_seq.shape[0]] = s.gt_node_seq
-        origin[i] = s.origin
+            self.agent_node_mask[i, s.agent_node_pairs[:, 0], s.agent_node_pairs[:, 1]] = True
+        self.start_node_mask[i, s.start_nodes] = True
+        self.target_future[i] = s.target_future
+        self.gt_node_seq[i, : s.gt_node_seq.shape[0]] = s.gt_node_seq
+        self.origin[i] = s.origin
+
+
+def _flat_edges(samples: Sequence[SceneSample], n_max: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every sample's successor and proximal edges as one (2, E) graph over ``b * n_max + n``, and their types."""
+    edges, types = [], []
+    for i, s in enumerate(samples):
         offset = i * n_max
         for kind, e in ((SUCCESSOR, s.succ_edges), (PROXIMAL, s.prox_edges)):
             if e.size:
                 edges.append(e + offset)
                 types.append(np.full(e.shape[0], kind, np.int64))
-        if s.gt_edges.size:
-            gt_edges.append(
-                np.concatenate([np.full((s.gt_edges.shape[0], 1), i, np.int64), s.gt_edges], axis=1)
-            )
-
     edge_index = np.concatenate(edges).T if edges else np.zeros((2, 0), np.int64)
     edge_type = np.concatenate(types) if types else np.zeros((0,), np.int64)
-    gt = np.concatenate(gt_edges) if gt_edges else np.zeros((0, 3), np.int64)
-    return Batch(
-        target_hist=torch.from_numpy(target_hist),
-        target_hist_mask=torch.from_numpy(target_hist_mask),
-        agent_hist=torch.from_numpy(agent_hist),
-        agent_hist_mask=torch.from_numpy(agent_hist_mask),
-        agent_mask=torch.from_numpy(agent_hist_mask.any(-1)),
-        node_feats=torch.from_numpy(node_feats),
-        node_pose_mask=torch.from_numpy(node_pose_mask),
-        node_mask=torch.from_numpy(node_pose_mask.any(-1)),
-        edge_index=torch.from_numpy(np.ascontiguousarray(edge_index)),
-        edge_type=torch.from_numpy(edge_type),
-        agent_node_mask=torch.from_numpy(agent_node_mask),
-        start_node_mask=torch.from_numpy(start_node_mask),
-        target_future=torch.from_numpy(target_future),
-        gt_node_seq=torch.from_numpy(gt_node_seq),
-        gt_edges=torch.from_numpy(gt),
-        origin=torch.from_numpy(origin),
-        tokens=[s.token for s in samples],
-        map_names=[s.map_name for s in samples],
-    )
+    return edge_index, edge_type
+
+
+def _batched_gt_edges(samples: Sequence[SceneSample]) -> np.ndarray:
+    """The ground-truth edges of every sample as (b, u, v) rows."""
+    gt_edges = [
+        np.concatenate([np.full((s.gt_edges.shape[0], 1), i, np.int64), s.gt_edges], axis=1)
+        for i, s in enumerate(samples)
+        if s.gt_edges.size
+    ]
+    return np.concatenate(gt_edges) if gt_edges else np.zeros((0, 3), np.int64)
 
 
 def flip_horizontal(s: SceneSample) -> SceneSample:

@@ -9,7 +9,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from predzoo.data.batch import collate, flip_horizontal
-from predzoo.data.cache import read_manifest
+from predzoo.data.cache import MANIFEST, read_manifest
 from predzoo.data.shards import ShardReader, file_digest
 from predzoo.errors import CacheError
 from predzoo.scene_config import SceneConfig
@@ -37,7 +37,13 @@ class CacheDataset(Dataset):
                 f"{self.cache_dir} is incomplete (interrupted prepare?): run prepare again to finish it"
             )
         self.manifest = manifest
-        self.config = SceneConfig.from_dict(manifest["config"])
+        try:
+            self.config = SceneConfig.from_dict(manifest["config"])
+        except (TypeError, ValueError) as exc:
+            raise CacheError(
+                f"{self.cache_dir / MANIFEST} holds a scene config this predzoo does not know ({exc}); "
+                "prepare the cache again"
+            ) from None
         self.readers: list[ShardReader] = []
         for name in sorted(manifest["shards"]):
             entry = manifest["shards"][name]

@@ -15,15 +15,17 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import shapely
-from nuscenes.map_expansion.arcline_path_utils import discretize_lane
-from nuscenes.map_expansion.map_api import NuScenesMap
 from scipy.spatial import cKDTree
 
 from predzoo.geometry import polygon_union, wrap_angle
 from predzoo.scene_config import SceneConfig
+
+if TYPE_CHECKING:  # the devkit is imported where a nuScenes map is read, so listing plugins stays light
+    from nuscenes.map_expansion.map_api import NuScenesMap
 
 
 def centerline_poses(xy: np.ndarray) -> np.ndarray:
@@ -77,6 +79,8 @@ class MapLaneGraph:
     @classmethod
     def build(cls, nusc_map: NuScenesMap, config: SceneConfig) -> MapLaneGraph:
         """Discretise, split, connect and flag every lane and lane connector of ``nusc_map``."""
+        from nuscenes.map_expansion.arcline_path_utils import discretize_lane
+
         records = list(nusc_map.lane) + list(nusc_map.lane_connector)
         lanes = {
             r["token"]: np.asarray(discretize_lane(nusc_map.arcline_path_3[r["token"]], config.pose_spacing))

@@ -50,8 +50,10 @@ class AgentFrame:
         return np.array([[c, -s], [s, c]])
 
     def to_local(self, xy: np.ndarray) -> np.ndarray:
-        """Global ``(..., 2)`` points in this frame."""
-        return (xy - self.origin_xy) @ self.rot.T
+        """Global ``(..., 2)`` points in this frame; a non-finite point stays non-finite, without a
+        warning (callers mask or skip it)."""
+        with np.errstate(invalid="ignore", over="ignore"):
+            return (xy - self.origin_xy) @ self.rot.T
 
 
 def inside_extent(local_xy: np.ndarray, extent: tuple[float, float, float, float]) -> np.ndarray:
@@ -77,16 +79,26 @@ def history_features(
         rate, each ``(M,)`` (NaN where undefined: stored as 0 and counted in the notes by ``motion_gap``);
         ``category`` ``(M,)`` codes of :mod:`predzoo.data.annotations` (``PEDESTRIAN`` sets the flag).
         Only the rows a history uses are read, so per-dataroot arrays are passed without a copy.
+
+    A state whose position is not finite (a NaN in the tables) is masked like a missing one, so one bad
+    pose costs its own slot, not every sample it appears in; the notes count such slots
+    (``target_poses_masked_non_finite``, ``agent_poses_masked_non_finite``), while the motion notes
+    count every state the tables hold.
     """
-    valid = hist_rows >= 0
+    present = hist_rows >= 0
     h = np.maximum(hist_rows, 0)
     feats = np.zeros((*hist_rows.shape, 6), np.float64)
     feats[..., :2] = frame.to_local(xy[h])
+    valid = present & np.isfinite(feats[..., :2]).all(axis=-1)
     m = np.stack([a[h] for a in motion], axis=-1)
     feats[..., 2:5] = np.where(np.isfinite(m), m, 0.0)
     feats[..., 5] = (category[h] == PEDESTRIAN).astype(np.float64)
     feats[~valid] = 0.0
-    notes = Counter(motion_notes(valid, motion_gap[h]))
+    notes = Counter(motion_notes(present, motion_gap[h]))
+    masked = present & ~valid
+    for who, rows in (("target", masked[:1]), ("agent", masked[1:])):
+        if rows.any():
+            notes[f"{who}_poses_masked_non_finite"] += int(rows.sum())
     if valid[0].sum() == 1:
         notes["no_history"] += 1
     return feats, valid, notes

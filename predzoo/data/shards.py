@@ -5,7 +5,8 @@ bytes at a 64-byte aligned offset. Every :class:`SceneSample` array field is sto
 first axis over the shard's samples, with an ``(S + 1,)`` offsets array, so a sample is a slice and no
 sample is padded. Index arrays are stored as int32 (half the bytes) and widened to int64 on read.
 
-Files are written to a temporary name and renamed into place, so a reader never sees half a shard.
+Files are written to a temporary name and renamed into place, so a reader never sees half a shard; a
+write that fails (a full disk, Ctrl-C) deletes its temporary, so the space it held is free for the rerun.
 """
 
 from __future__ import annotations
@@ -15,12 +16,13 @@ import json
 import os
 import socket
 import struct
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
-from predzoo.errors import CacheError
+from predzoo.errors import CacheError, storage_error
 from predzoo.schema import ARRAY_FIELDS, STRING_FIELDS, SceneSample
 
 MAGIC = b"PZSHARD1"
@@ -54,6 +56,21 @@ def temporary_writer(path: Path) -> tuple[str, int | None]:
     return host, int(pid) if host and pid.isdigit() else None
 
 
+@contextmanager
+def atomic_write(path: Path, tmp: Path, what: str = "file") -> Iterator[None]:
+    """Rename ``tmp``, written inside the block, to ``path``; on any failure delete ``tmp`` instead (a
+    full disk keeps no half file that would fill it again on the rerun), and report a failed write as
+    one line naming ``path`` and the free space."""
+    try:
+        yield
+        os.replace(tmp, path)
+    except BaseException as exc:
+        tmp.unlink(missing_ok=True)
+        if isinstance(exc, OSError):
+            raise storage_error(path, exc, what) from exc
+        raise
+
+
 def write_shard(path: Path, samples: Sequence[SceneSample]) -> tuple[int, str]:
     """Write ``samples`` atomically to ``path``; return (bytes, digest)."""
     arrays: dict[str, np.ndarray] = {}
@@ -76,7 +93,7 @@ def write_shard(path: Path, samples: Sequence[SceneSample]) -> tuple[int, str]:
     head = json.dumps(header, separators=(",", ":")).encode()
     start = -(-(len(MAGIC) + 8 + len(head)) // ALIGN) * ALIGN
     tmp = path.with_name(f".{path.name}.tmp{temporary_tag()}")
-    with open(tmp, "wb") as fh:
+    with atomic_write(path, tmp, "shard"), open(tmp, "wb") as fh:
         fh.write(MAGIC + struct.pack("<Q", len(head)) + head)
         for name, arr in arrays.items():
             fh.seek(start + header["arrays"][name]["offset"])
@@ -84,7 +101,6 @@ def write_shard(path: Path, samples: Sequence[SceneSample]) -> tuple[int, str]:
         fh.truncate(start + offset)
         fh.flush()
         os.fsync(fh.fileno())
-    os.replace(tmp, path)
     return path.stat().st_size, file_digest(path)
 
 

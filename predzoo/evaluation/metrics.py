@@ -20,6 +20,11 @@ CPU): no Python loop over samples, modes or points. Definitions (B samples, K mo
 - When k exceeds the number of modes K, k is clamped to K (the devkit's ``desired_number_of_modes``):
   ``minADE_10`` of a 5-mode prediction is its ``minADE_5``.
 - Each is averaged over samples (the devkit's ``RowMean``).
+- A point with a non-finite predicted coordinate (NaN, ±inf) is infinitely far from the ground truth:
+  a mode holding one misses and its ADE and FDE are ``inf``, so it is never the best mode while any
+  other is finite, and a sample whose top-k modes are all non-finite has ``minADE_k = inf`` (and so
+  does the mean). NaN compares as False, so without this rule a decoder that returns NaN would never
+  miss. Finite predictions score exactly as before.
 
 **OffRoadRate** — as the devkit's ``OffRoadRate`` computes it (tested against that class to 1e-6): the
 fraction of a sample's modes (all of them, up to the 25 a submission holds) that are not entirely on the
@@ -29,7 +34,8 @@ arrays the submission writes); each mode's unique points get FITPACK's smoothing
 point lands outside the map's fixed canvas or on a 0 pixel of the drivable-area mask at 10 px/m.
 :mod:`predzoo.evaluation.raster` builds that mask once per map, only over the window that holds the
 drivable area and bit-packed (the devkit rasterises all four full maps, ~3 GB). So a corner cut between
-two on-road points is off-road, and the boundary is quantised to 0.1 m pixels.
+two on-road points is off-road, and the boundary is quantised to 0.1 m pixels. A mode with a non-finite
+point is off-road (it is not on the drivable area), and its final point reaches no lane for ``lanes_10``.
 
 ``OffRoadRatePolygon`` (optional, ``polygon_offroad=True``) is predzoo's earlier, exact-geometry test: the
 F predicted points themselves (optionally ``offroad_substeps`` linear sub-points per step) against the
@@ -57,7 +63,8 @@ prepended, so there are F steps ``d_t = p_t − p_{t−1}``:
 
 - ``var_yaw_10`` (rad²), ``var_speed_10`` ((m/s)²), ``var_acc_10`` ((m/s²)²): the population variance
   (``ddof = 0``, unweighted by probability) over the modes of final heading, average speed and
-  average acceleration.
+  average acceleration. A sample with a non-finite mode among them has NaN for all three, and so
+  has their mean: there is no variance of points that are not points.
 - ``lanes_10``: the number of distinct final lanes. Each mode's final point (global frame) goes to the
   nearest lane pose of the map's :class:`~predzoo.data.lane_graph.MapLaneGraph` whose yaw agrees with
   the mode's final heading within ``lane_yaw`` (π/4) and that lies within ``lane_max_dist`` (5 m) —
@@ -157,6 +164,9 @@ def displacement_metrics(
     """
     traj, probs, gt = as_numpy(traj), as_numpy(probs), as_numpy(gt)
     dist = np.linalg.norm(traj - gt[:, None], axis=-1)  # (B, K, F)
+    broken = ~np.isfinite(traj).all(axis=-1)  # (B, K, F): a predicted point that is not a point
+    if broken.any():
+        dist = np.where(broken, np.inf, dist)  # infinitely far: a miss, never the best mode
     order = rank_modes(probs)
     ranked = {
         "minADE": np.take_along_axis(dist.mean(-1), order, 1),
@@ -240,18 +250,20 @@ def nearest_lanes(
     max_dist: float = 5.0,
 ) -> np.ndarray:
     """(M,) lane index of the nearest lane pose within ``max_dist`` whose yaw is within ``yaw_threshold``
-    of ``yaw``, −1 where none; ``xy`` (M, 2) and ``yaw`` (M,) in the frame of ``tree`` (global).
+    of ``yaw``, −1 where none (and where ``xy`` or ``yaw`` is not finite); ``xy`` (M, 2) and ``yaw`` (M,)
+    in the frame of ``tree`` (global).
 
     All pairs within ``max_dist`` come from one KD-tree join, so the answer is exact (no k-nearest cut).
     """
     xy = np.asarray(xy, np.float64)
     out = np.full(xy.shape[0], -1, np.int64)
-    if xy.shape[0] == 0 or tree.n == 0:
+    finite = np.flatnonzero(np.isfinite(xy).all(axis=-1) & np.isfinite(yaw))  # others reach no lane
+    if finite.size == 0 or tree.n == 0:
         return out
-    pairs = cKDTree(xy).sparse_distance_matrix(tree, max_dist, output_type="ndarray")
+    pairs = cKDTree(xy[finite]).sparse_distance_matrix(tree, max_dist, output_type="ndarray")
     if pairs.size == 0:
         return out
-    i, j, d = pairs["i"].astype(np.int64), pairs["j"].astype(np.int64), pairs["v"]
+    i, j, d = finite[pairs["i"].astype(np.int64)], pairs["j"].astype(np.int64), pairs["v"]
     ok = np.abs(wrap_angle(yaw[i] - pose_yaw[j])) < yaw_threshold
     i, j, d = i[ok], j[ok], d[ok]
     if i.size == 0:
@@ -356,6 +368,10 @@ class MetricAccumulator:
         # "the variance of average speeds (σ²speed) and accelerations (σ²acc) for the set of K trajectories"
         out[f"var_speed_{dk}"] = kin["mean_speed"].var(axis=1)
         out[f"var_acc_{dk}"] = kin["mean_acc"].var(axis=1)
+        broken = ~np.isfinite(top).all(axis=(1, 2, 3))  # (B,): a top mode that is not a path
+        if broken.any():
+            for name in ("var_yaw", "var_speed", "var_acc"):
+                out[f"{name}_{dk}"] = np.where(broken, np.nan, out[f"{name}_{dk}"])
 
         if self.maps is not None:
             origin = as_numpy(batch.origin)
@@ -367,12 +383,20 @@ class MetricAccumulator:
             polygon = np.zeros(top.shape[:2], bool)
             lanes = np.full(top.shape[:2], -1, np.int64)
             names = np.asarray(batch.map_names)
+            # a mode with a non-finite point is off the drivable area; it is scored as the origin's
+            # point, so that the spline and the polygon test see numbers, and then marked off-road
+            scored_broken = ~np.isfinite(scored).all(axis=(-2, -1))
+            glob_broken = ~np.isfinite(glob).all(axis=(-2, -1))
+            if scored_broken.any():
+                scored = np.where(scored_broken[..., None, None], origin[:, None, None, :2], scored)
             for name in sorted(set(batch.map_names)):  # one vectorised pass per map, not per sample
                 rows = np.flatnonzero(names == name)
                 offroad[rows] = offroad_modes(scored[rows], self.maps.drivable_raster(name))
                 if self.polygon_offroad:
                     polygon[rows] = offroad_polygon_modes(
-                        glob[rows], self.maps.drivable_area(name), self.offroad_substeps
+                        np.where(glob_broken[rows, :, None, None], origin[rows, None, None, :2], glob[rows]),
+                        self.maps.drivable_area(name),
+                        self.offroad_substeps,
                     )
                 graph = self.maps.lane_graph(name)
                 lanes[rows] = nearest_lanes(
@@ -384,6 +408,8 @@ class MetricAccumulator:
                     self.lane_yaw,
                     self.lane_max_dist,
                 ).reshape(rows.size, -1)
+            offroad |= scored_broken
+            polygon |= glob_broken
             # "The offroad rate measures the fraction of predictions that are off the road" (the devkit's)
             out["OffRoadRate"] = offroad.mean(axis=1)
             if self.polygon_offroad:
@@ -493,3 +519,11 @@ def devkit_probabilities(probs: np.ndarray) -> np.ndarray:
     for i in range(q.shape[1] - 2, -1, -1):
         q[:, i] = np.maximum(q[:, i], np.nextafter(q[:, i + 1], np.inf))
     return q
+
+
+def json_metrics(metrics: Mapping[str, Any]) -> dict[str, Any]:
+    """``metrics`` for JSON, which has no NaN or infinity: a non-finite value is written as null."""
+    return {
+        name: None if isinstance(value, float) and not math.isfinite(value) else value
+        for name, value in metrics.items()
+    }

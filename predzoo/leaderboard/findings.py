@@ -136,35 +136,35 @@ def findings(
         (without them, seed means are compared).
     """
     n = _Numbers(results, decoder_plugins or {}, targets or {})
-    out = []
+    return [_offroad_finding(n), *_diversity_findings(n), _encoder_finding(n)]
 
-    # 1. Table 3: traversal-conditioned decoders go off-road least: each below each other decoder.
+
+def _offroad_finding(n: _Numbers) -> Finding:
+    """Table 3: traversal-conditioned decoders go off-road least: each below each other decoder."""
     claim = "Traversal-conditioned decoders (Traversals + LV, Traversal only) have the lowest off-road rate (Table 3)"
     metric = "OffRoadRate"
     trav = [c for p in TRAVERSAL_DECODERS if (c := n.decoder(p, metric))]
     other = [c for p in OTHER_DECODERS if (c := n.decoder(p, metric))]
     if not trav or not other:
         measured = ", ".join(c[1] for c in trav + other) or "none"
-        out.append(
-            _not_measured(
-                "offroad",
-                claim,
-                f"needs {COMPARISON_ENCODER} with a traversal-conditioned decoder ({', '.join(TRAVERSAL_DECODERS)}) "
-                f"and another ({', '.join(OTHER_DECODERS)}); measured: {measured}",
-            )
+        return _not_measured(
+            "offroad",
+            claim,
+            f"needs {COMPARISON_ENCODER} with a traversal-conditioned decoder ({', '.join(TRAVERSAL_DECODERS)}) "
+            f"and another ({', '.join(OTHER_DECODERS)}); measured: {measured}",
         )
-    else:
-        found = n.claim("offroad", claim, metric, [(t, o) for t in trav for o in other], expected=-1)
-        measured = {n.plugins.get(c[1], c[1]) for c in trav + other}
-        missing = [p for p in (*TRAVERSAL_DECODERS, *OTHER_DECODERS) if p not in measured]
-        if missing:  # judged on part of Table 3: say so next to the verdict
-            found = replace(
-                found, detail=f"{found.detail}; judged without {', '.join(missing)} (not measured)"
-            )
-        out.append(found)
+    found = n.claim("offroad", claim, metric, [(t, o) for t in trav for o in other], expected=-1)
+    measured = {n.plugins.get(c[1], c[1]) for c in trav + other}
+    missing = [p for p in (*TRAVERSAL_DECODERS, *OTHER_DECODERS) if p not in measured]
+    if missing:  # judged on part of Table 3: say so next to the verdict
+        found = replace(found, detail=f"{found.detail}; judged without {', '.join(missing)} (not measured)")
+    return found
 
-    # 2. Table 4: sampled traversals spread the modes over more lanes than the latent variable alone.
-    # 3. Table 5: the latent variable adds longitudinal (speed) diversity to the traversals.
+
+def _diversity_findings(n: _Numbers) -> list[Finding]:
+    """Table 4: sampled traversals spread the modes over more lanes than the latent variable alone.
+    Table 5: the latent variable adds longitudinal (speed) diversity to the traversals."""
+    out = []
     for fid, text, metric, better, worse in (
         (
             "lanes",
@@ -193,8 +193,11 @@ def findings(
             )
         else:
             out.append(n.claim(fid, text, metric, [(a, b)], expected=+1))
+    return out
 
-    # 4. Table 2: proximal edges, then agent-node attention, each lower minADE_10.
+
+def _encoder_finding(n: _Numbers) -> Finding:
+    """Table 2: proximal edges, then agent-node attention, each lower minADE_10."""
     claim = (
         "Proximal edges and agent-node attention improve minADE_10 (suc → suc_prox → suc_prox_attn, Table 2)"
     )
@@ -202,10 +205,8 @@ def findings(
     steps = [n.decoder("pgp", metric, encoder=e) for e in ENCODER_STEPS]
     if any(c is None for c in steps):
         missing = ", ".join(e for e, c in zip(ENCODER_STEPS, steps, strict=True) if c is None)
-        out.append(
-            _not_measured("encoder", claim, f"needs pgp with {', '.join(ENCODER_STEPS)}; missing: {missing}")
+        return _not_measured(
+            "encoder", claim, f"needs pgp with {', '.join(ENCODER_STEPS)}; missing: {missing}"
         )
-    else:
-        s0, s1, s2 = (c for c in steps if c is not None)
-        out.append(n.claim("encoder", claim, metric, [(s1, s0), (s2, s1)], expected=-1))
-    return out
+    s0, s1, s2 = (c for c in steps if c is not None)
+    return n.claim("encoder", claim, metric, [(s1, s0), (s2, s1)], expected=-1)

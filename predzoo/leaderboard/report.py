@@ -361,56 +361,10 @@ def write_report(
     all_comparisons: dict[str, list[dict[str, Any]]] = {}
     for table in plan.tables:
         rows = table_results(plan, table, records)
-        md, text = markdown_table(table, rows), csv_table(table, rows)
-        (out / "tables" / f"{table.name}.md").write_text(f"### {table.title}\n\n{md}\n")
-        (out / "tables" / f"{table.name}.csv").write_text(text)
-        written[f"{table.name}.md"] = out / "tables" / f"{table.name}.md"
-        written[f"{table.name}.csv"] = out / "tables" / f"{table.name}.csv"
-        section = f"## {table.title}\n\n{md}\n"
-        shown = {
-            (r.row.label if not r.baseline else "constant velocity"): r.metrics for r in rows if r.metrics
-        }
-        if plots and shown:
-            from predzoo.plots import plot_metrics_bars
-
-            errors = {
-                label: {m: t_interval([x[m] for x in ms if m in x])[1] for m in table.metrics}
-                for label, ms in shown.items()
-            }
-            png = plot_metrics_bars(
-                shown, table.metrics, out / "plots" / f"{table.name}.png", title=table.title, errors=errors
-            )
-            written[f"{table.name}.png"] = png
-            section += f"\n![{table.caption}](plots/{table.name}.png)\n"
         comps = comparisons(table, rows, results, targets)
         if comps:
             all_comparisons[table.name] = comps
-            full = " + ".join(FULL_MODEL)
-            section += (
-                f"\nDifference from the full model ({full}), row − full: mean and 95 % interval "
-                "over seeds and paired test targets (training noise and test-target sampling); ✓ / ✗ / ?: the paper's sign of the "
-                "difference (in brackets) holds / is contradicted / is inconclusive here"
-                f" (inconclusive whenever a row has fewer than {MIN_SEEDS} seeds).\n\n"
-                f"{comparison_markdown(table, comps)}\n"
-            )
-            if plots:
-                from predzoo.plots import plot_differences
-
-                png = plot_differences(
-                    {
-                        c["label"]: {
-                            m: (x["estimate"], x["low"], x["high"], x["paper"])
-                            for m, x in c["metrics"].items()
-                        }
-                        for c in comps
-                    },
-                    table.metrics,
-                    out / "plots" / f"{table.name}-vs-full.png",
-                    title=f"{table.title}: row − {full} (95 % intervals; x: the paper's difference)",
-                )
-                written[f"{table.name}-vs-full.png"] = png
-                section += f"\n![difference from the full model](plots/{table.name}-vs-full.png)\n"
-        sections.append(section)
+        sections.append(_table_section(table, rows, comps, out, plots, written))
     write_json(out / "comparisons.json", {"full_model": list(FULL_MODEL), "tables": all_comparisons})
     written["comparisons.json"] = out / "comparisons.json"
 
@@ -419,6 +373,103 @@ def write_report(
     write_json(out / "findings.json", {"findings": [dataclasses.asdict(f) for f in found]})
     written["findings.json"] = out / "findings.json"
 
+    parts = [
+        "# predzoo leaderboard",
+        "",
+        *_settings(plan, list(shards)),
+        *_sweep_lines(records, commands, machines),
+        "",
+        _cells_legend(),
+        "",
+        *sections,
+        "## The paper's findings on this data",
+        "",
+        *(_finding_line(f) for f in found),
+        "",
+    ]
+    parts += convergence_section(plan, records, out, plots, written)
+    if plan.data.preset:
+        parts += [SUMO_TOWN_CAVEATS, ""]
+    parts += _failed_runs(records)
+    parts += _runs_table(records, out)
+    (out / "leaderboard.md").write_text("\n".join(parts) + "\n")
+    written["leaderboard.md"] = out / "leaderboard.md"
+    write_runs_json(out / RUNS_JSON, plan, list(records), list(shards), commands, machines)
+    written[RUNS_JSON] = out / RUNS_JSON
+    return written
+
+
+def _table_section(
+    table: Table,
+    rows: Sequence[RowResult],
+    comps: Sequence[dict[str, Any]],
+    out: Path,
+    plots: bool,
+    written: dict[str, Path],
+) -> str:
+    """Write one table's Markdown and CSV files (and its charts); returns its section of the report."""
+    md, text = markdown_table(table, rows), csv_table(table, rows)
+    (out / "tables" / f"{table.name}.md").write_text(f"### {table.title}\n\n{md}\n")
+    (out / "tables" / f"{table.name}.csv").write_text(text)
+    written[f"{table.name}.md"] = out / "tables" / f"{table.name}.md"
+    written[f"{table.name}.csv"] = out / "tables" / f"{table.name}.csv"
+    section = f"## {table.title}\n\n{md}\n"
+    shown = {(r.row.label if not r.baseline else "constant velocity"): r.metrics for r in rows if r.metrics}
+    if plots and shown:
+        section += _metric_bars(table, shown, out, written)
+    if comps:
+        full = " + ".join(FULL_MODEL)
+        section += (
+            f"\nDifference from the full model ({full}), row − full: mean and 95 % interval "
+            "over seeds and paired test targets (training noise and test-target sampling); ✓ / ✗ / ?: the paper's sign of the "
+            "difference (in brackets) holds / is contradicted / is inconclusive here"
+            f" (inconclusive whenever a row has fewer than {MIN_SEEDS} seeds).\n\n"
+            f"{comparison_markdown(table, comps)}\n"
+        )
+        if plots:
+            section += _difference_plot(table, comps, out, written)
+    return section
+
+
+def _metric_bars(
+    table: Table, shown: dict[str, list[dict[str, float]]], out: Path, written: dict[str, Path]
+) -> str:
+    """Bar charts of the table's columns, with each row's 95 % interval over seeds as error bars."""
+    from predzoo.plots import plot_metrics_bars
+
+    errors = {
+        label: {m: t_interval([x[m] for x in ms if m in x])[1] for m in table.metrics}
+        for label, ms in shown.items()
+    }
+    png = plot_metrics_bars(
+        shown, table.metrics, out / "plots" / f"{table.name}.png", title=table.title, errors=errors
+    )
+    written[f"{table.name}.png"] = png
+    return f"\n![{table.caption}](plots/{table.name}.png)\n"
+
+
+def _difference_plot(
+    table: Table, comps: Sequence[dict[str, Any]], out: Path, written: dict[str, Path]
+) -> str:
+    """Each row's difference from the full model with its interval, and the paper's difference."""
+    from predzoo.plots import plot_differences
+
+    full = " + ".join(FULL_MODEL)
+    png = plot_differences(
+        {
+            c["label"]: {m: (x["estimate"], x["low"], x["high"], x["paper"]) for m, x in c["metrics"].items()}
+            for c in comps
+        },
+        table.metrics,
+        out / "plots" / f"{table.name}-vs-full.png",
+        title=f"{table.title}: row − {full} (95 % intervals; x: the paper's difference)",
+    )
+    written[f"{table.name}-vs-full.png"] = png
+    return f"\n![difference from the full model](plots/{table.name}-vs-full.png)\n"
+
+
+def _sweep_lines(records: Sequence[RunRecord], commands: list[str], machines: list[str]) -> list[str]:
+    """The header's list items on the runs: their states, worker and wall time, commands and machines."""
     counts: dict[str, int] = {}
     for r in records:
         counts[r.state] = counts.get(r.state, 0) + 1
@@ -427,9 +478,6 @@ def write_report(
     total = sum(r.wall_s or 0.0 for r in records)
     clock = sweep_time([r.run_dir for r in records if r.run_dir])
     parts = [
-        "# predzoo leaderboard",
-        "",
-        *_settings(plan, list(shards)),
         f"- runs: {', '.join(f'{counts[s]} {s}' for s in order if counts.get(s))}"
         + (f" ({reused} finished earlier, reused)" if reused else "")
         + f"; worker time {_seconds(total)}",
@@ -444,28 +492,27 @@ def write_report(
             parts.append(f"- {name}: {shown.format(items[0])}")
         elif items:
             parts += [f"- {name}s:", *(f"  - {shown.format(c)}" for c in items)]
-    parts += [
-        "",
+    return parts
+
+
+def _cells_legend() -> str:
+    return (
         f"Cells: mean ± the half-width of the 95 % t-interval over the finished seeds, [the paper's value]; "
         f"**bold**: the best of the column "
         f"(lowest; highest for {', '.join(sorted(HIGHER_IS_BETTER))}). The paper's values are on nuScenes "
-        "with its full schedule: on other data or budgets compare orderings, not values.",
-        "",
-        *sections,
-        "## The paper's findings on this data",
-        "",
-        *(_finding_line(f) for f in found),
-        "",
-    ]
-    parts += convergence_section(plan, records, out, plots, written)
-    if plan.data.preset:
-        parts += [SUMO_TOWN_CAVEATS, ""]
+        "with its full schedule: on other data or budgets compare orderings, not values."
+    )
+
+
+def _failed_runs(records: Sequence[RunRecord]) -> list[str]:
     failed = [r for r in records if r.state == FAILED]
-    if failed:
-        parts += ["## Failed runs", ""]
-        parts += [f"- `{r.name}`: {r.error}" for r in failed]
-        parts.append("")
-    parts += [
+    if not failed:
+        return []
+    return ["## Failed runs", "", *(f"- `{r.name}`: {r.error}" for r in failed), ""]
+
+
+def _runs_table(records: Sequence[RunRecord], out: Path) -> list[str]:
+    lines = [
         "## Runs",
         "",
         "| run | state | worker time | attempts | config digest | folder |",
@@ -473,15 +520,11 @@ def write_report(
     ]
     for r in records:
         folder = f"`{_shown(r.run_dir, out)}`" if r.run_dir else "–"
-        parts.append(
+        lines.append(
             f"| {r.name} | {r.state}{' (earlier)' if r.reused else ''} | {_seconds(r.wall_s)} | {r.attempts} "
             f"| {r.digest or '–'} | {folder} |"
         )
-    (out / "leaderboard.md").write_text("\n".join(parts) + "\n")
-    written["leaderboard.md"] = out / "leaderboard.md"
-    write_runs_json(out / RUNS_JSON, plan, list(records), list(shards), commands, machines)
-    written[RUNS_JSON] = out / RUNS_JSON
-    return written
+    return lines
 
 
 def _shown(path: str, out: Path) -> str:

@@ -4,8 +4,14 @@ predzoo's built-ins (``plugins/``, imported as ``predzoo_plugins``) are entry po
 distribution, so they load exactly like a third party's. Rather than pluggy's
 ``load_setuptools_entrypoints`` (which skips a taken name silently and stops at the first failing import),
 the entry points are walked here: a plugin that fails to import or to validate is recorded with its name
-and distribution while the rest load, two distributions declaring one entry-point name is an error naming
-both, and ``check_pending()`` runs after each plugin so a misspelt hook is blamed on the right one.
+and distribution while the rest load, and ``check_pending()`` runs after each plugin so a misspelt hook
+is blamed on the right one. No failure stops the manager: it is listed by ``predzoo plugins``, warned
+about (:class:`PluginWarning`) and named by a lookup of a name nobody provides, so a broken third-party
+plugin stops only the commands that need it.
+
+Entry-point names: the built-ins load first, so a built-in's name is never taken; a third party declaring
+one is not imported, and is recorded as failed. Of two third parties sharing a name, the first in name
+order loads and the second is recorded as failed, naming both.
 
 ``PREDZOO_DISABLE_PLUGIN_AUTOLOAD=1`` loads only predzoo's own entry points.
 """
@@ -26,6 +32,10 @@ from predzoo.errors import PluginError
 ENTRY_POINT_GROUP = "predzoo"
 DISABLE_AUTOLOAD_ENV = "PREDZOO_DISABLE_PLUGIN_AUTOLOAD"
 BUILTIN_DISTRIBUTION = "predzoo"
+
+
+class PluginWarning(UserWarning):
+    """A plugin that failed to load, or a name of it that was set aside; the rest of predzoo works."""
 
 
 @dataclass(frozen=True)
@@ -82,11 +92,7 @@ class PluginManager(pluggy.PluginManager):
 
     def add_plugin(self, plugin: object, info: PluginInfo) -> None:
         """Register ``plugin`` under ``info.name`` and validate its hooks; raise a named ``PluginError``."""
-        if info.name in self.infos:
-            raise PluginError(
-                f"{info.describe()} clashes with {self.infos[info.name].describe()}: both use the "
-                f"entry-point name '{info.name}'; rename one"
-            )
+        self.check_name(info)
         try:
             self.register(plugin, name=info.name)
         except (ValueError, pluggy.PluginValidationError) as exc:
@@ -98,24 +104,33 @@ class PluginManager(pluggy.PluginManager):
             raise PluginError(f"{info.describe()} is invalid: {exc}") from exc
         self.infos[info.name] = info
 
+    def check_name(self, info: PluginInfo) -> None:
+        """Raise a ``PluginError`` naming both plugins when ``info.name`` is taken."""
+        taken = self.infos.get(info.name)
+        if taken is None:
+            return
+        if taken.builtin and not info.builtin:
+            raise PluginError(
+                f"{info.describe()} uses the entry-point name '{info.name}' of predzoo's built-in "
+                f"{taken.describe()}; it was not loaded (the built-in is kept): rename its entry point"
+            )
+        raise PluginError(
+            f"{info.describe()} clashes with {taken.describe()}: both use the "
+            f"entry-point name '{info.name}'; rename one"
+        )
+
     def load_entry_points(self, entry_points: Iterable[metadata.EntryPoint] | None = None) -> None:
-        """Import and register every ``predzoo`` entry point, recording failures instead of stopping."""
+        """Import and register every ``predzoo`` entry point, built-ins first, recording failures instead
+        of stopping."""
         if entry_points is None:
             entry_points = metadata.entry_points(group=ENTRY_POINT_GROUP)
         only_builtin = _autoload_disabled()
-        for ep in sorted(entry_points, key=lambda e: e.name):
-            dist = getattr(ep, "dist", None)
-            dist_name = dist.metadata["Name"] if dist is not None else None
-            info = PluginInfo(
-                name=ep.name,
-                module=ep.value,
-                distribution=dist_name,
-                version=dist.version if dist is not None else None,
-                builtin=dist_name is not None and _normalise(dist_name) == BUILTIN_DISTRIBUTION,
-            )
+        infos = [(_entry_point_info(ep), ep) for ep in entry_points]
+        for info, ep in sorted(infos, key=lambda pair: (not pair[0].builtin, pair[0].name)):
             if only_builtin and not info.builtin:
                 continue
             try:
+                self.check_name(info)  # before importing: a plugin that cannot be registered never runs
                 try:
                     plugin = ep.load()
                 except Exception as exc:  # any import-time failure is the plugin's, reported by name
@@ -137,6 +152,18 @@ class PluginManager(pluggy.PluginManager):
             )
 
 
+def _entry_point_info(ep: metadata.EntryPoint) -> PluginInfo:
+    dist = getattr(ep, "dist", None)
+    dist_name = dist.metadata["Name"] if dist is not None else None
+    return PluginInfo(
+        name=ep.name,
+        module=ep.value,
+        distribution=dist_name,
+        version=dist.version if dist is not None else None,
+        builtin=dist_name is not None and _normalise(dist_name) == BUILTIN_DISTRIBUTION,
+    )
+
+
 _manager: PluginManager | None = None
 
 
@@ -147,11 +174,11 @@ def build_plugin_manager(entry_points: Iterable[metadata.EntryPoint] | None = No
     return pm
 
 
-def get_plugin_manager(strict: bool = True) -> PluginManager:
+def get_plugin_manager(strict: bool = False) -> PluginManager:
     """The process-wide manager, built on first use.
 
-    :param strict: raise a ``PluginError`` naming the plugin if any failed to load; ``predzoo plugins``
-        passes ``False`` to list failures instead.
+    :param strict: raise a ``PluginError`` naming the plugin if any failed to load. Commands do not:
+        a failure stops only a lookup of a name nobody provides (:mod:`predzoo.registry.components`).
     """
     global _manager
     if _manager is None:

@@ -38,7 +38,7 @@ from predzoo.errors import PluginError, did_you_mean
 from predzoo.leaderboard_rows import LeaderboardRow, LeaderboardTable
 from predzoo.model.encoder_config import EncoderConfig
 from predzoo.options import build_config, config_dict
-from predzoo.registry.components import get_component, get_decoder
+from predzoo.registry.components import catalog, get_component, get_decoder
 
 REGISTRY_ENV = "PREDZOO_REGISTRY"
 REGISTRY_FILE = "registry.toml"
@@ -150,6 +150,7 @@ class _Checker:
             raise PluginError(f"{self.path.name}: {exc}") from None
 
     def component(self, kind: str, name: str, where: str) -> Any:
+        catalog()  # collected first: a plugin's own failure is not this key's
         try:
             return get_component(kind, name).cls
         except PluginError as exc:

@@ -179,10 +179,11 @@ def test_a_prepare_deletes_the_half_written_shards_of_killed_writers_only(tmp_pa
     import subprocess
     import sys
 
-    from predzoo.data.cache import STALE_TEMPORARY_SECONDS
+    from predzoo.data.cache import MARKER, STALE_TEMPORARY_SECONDS
 
     out = tmp_path / "c"
     out.mkdir()
+    (out / MARKER).touch()  # a cache folder predzoo made (prepare writes into no other)
     dead = subprocess.run(
         [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True
     )

@@ -1,4 +1,4 @@
-"""The inference-time lane filter of the sampling decoders (``SamplingConfig.lane_filter_dist``, issue 9):
+"""The inference-time lane filter of the sampling decoders (``SamplingConfig.lane_filter_dist``):
 weighted K-means, the sample-to-lane distance, what the modes become, and the evaluation-time override."""
 
 from __future__ import annotations

@@ -259,7 +259,7 @@ def test_tiny_leaderboard_writes_tables_equal_to_each_runs_metrics(full):
 
 @pytest.mark.slow
 def test_the_report_shows_convergence_curves_wall_time_and_the_command(full, tmp_path):
-    """Issue 11: per model the selected epochs and the last-fifth gain (from each run's log), a figure of
+    """Per model the selected epochs and the last-fifth gain (from each run's log), a figure of
     every run's validation curve, one run per decoder in full, the sweep's wall time and its command."""
     plan, records, _, _ = full
     out = tmp_path / "again"

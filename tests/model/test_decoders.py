@@ -276,7 +276,7 @@ def test_samples_equal_the_mlp_on_concatenated_inputs(decoder, batch):
 
 @pytest.mark.parametrize("rows", [0, 1, 63, 200, 256])
 def test_concat_mlp_sampled_without_autograd_in_chunks_gives_the_same_bits(rows, monkeypatch):
-    """Inference runs the samples through in chunks (issue 10); the bits are those of the whole pass."""
+    """Inference runs the samples through in chunks; the bits are those of the whole pass."""
     import predzoo.model.layers as layers
 
     monkeypatch.setattr(layers, "SAMPLED_CHUNK", 64)  # 200 rows: 3 chunks of 66-67; 63: one

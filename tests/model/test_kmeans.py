@@ -87,7 +87,7 @@ def _rows_settling_at_different_iterations(seed: int) -> torch.Tensor:
 @pytest.mark.parametrize("iters", [3, 20, 100])
 def test_rows_leaving_at_their_fixed_point_change_nothing(weighted, iters):
     """The row-by-row early exit gives bit for bit what iterating every row gives, whatever the
-    iteration at which each row settles (issue 10)."""
+    iteration at which each row settles."""
     for seed in range(3):
         x = _rows_settling_at_different_iterations(seed)
         w = None

@@ -103,7 +103,7 @@ def test_sampled_traversals_follow_existing_edges(proximal):
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_rollout_of_live_walkers_only_equals_stepping_every_walker(seed, monkeypatch):
-    """Stepping only the walkers not yet at the end state (issue 10) draws the same traversals."""
+    """Stepping only the walkers not yet at the end state draws the same traversals."""
     _, enc, pol = encode(seed=seed)
     mask = enc.start_node_mask.clone()
     mask[1] = False  # a batch element without start nodes: all END

@@ -1,4 +1,4 @@
-"""The fast route attention (``AttentionPool.along_paths``, issue 10) against the straightforward one.
+"""The fast route attention (``AttentionPool.along_paths``) against the straightforward one.
 
 The reference copies each path's node encodings, adds the positional code and runs the plain
 multi-head attention over them: exactly what PGP's aggregator does, and easy to check by eye. The fast

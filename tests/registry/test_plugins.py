@@ -34,6 +34,7 @@ from predzoo.registry import (
     registry_path,
     reset_plugin_manager,
 )
+from predzoo.registry.plugin_manager import PluginWarning
 
 ROOT = Path(__file__).resolve().parents[2]
 BUILTIN_DECODERS = ["goals_lv", "lv_only", "mtp", "pgp", "traversal_only"]
@@ -176,7 +177,7 @@ def test_plugin_failing_to_import_is_named_and_others_still_load(site):
         PluginError,
         match=r"plugin 'broken' from predzoo-broken 1.0 failed to import: ModuleNotFoundError.*no_such_module_xyz",
     ):
-        get_plugin_manager()
+        get_plugin_manager(strict=True)
     pm = get_plugin_manager(strict=False)
     assert [f.name for f in pm.failures] == ["broken"]
     assert sorted(catalog(pm).components["decoder"]) == BUILTIN_DECODERS
@@ -193,9 +194,12 @@ def test_cli_reports_a_failing_plugin_in_one_line(site, capsys):
     out = capsys.readouterr().out
     assert "broken" in out and "failed" in out
     reset_plugin_manager()
+    with pytest.warns(PluginWarning, match="boom"):
+        get_decoder("pgp")  # a command that does not need the broken plugin works
     with pytest.raises(PluginError, match="boom"):
-        get_decoder("pgp")
-    assert main(["plugins", "--params"]) == 1  # a command that needs every plugin stops with one line
+        get_decoder("demo")
+    registry = registry_with(site / "needs-demo", '[decoder.demo]\nplugin = "demo"\n')
+    assert main(["plugins", "--params", "--registry", str(registry)]) == 1  # one that might, stops
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "plugin 'broken' from predzoo-broken 1.0 failed to import" in err
 
@@ -217,7 +221,7 @@ def test_two_classes_with_one_name_are_an_error_naming_both(site):
         PluginError,
         match=r"decoder 'clash' is registered twice: .*OneDecoder by plugin 'one' from predzoo-one 1.0 and .*TwoDecoder by plugin 'two' from predzoo-two 1.0",
     ):
-        list_decoders()
+        get_decoder_cls("clash")
 
 
 def test_a_builtin_name_cannot_be_taken_over(site):
@@ -227,10 +231,10 @@ def test_a_builtin_name_cannot_be_taken_over(site):
         {"evil": "predzoo_evil"},
         {"predzoo_evil": GOOD_DECODER.format(cls="EvilDecoder", name="pgp")},
     )
-    with pytest.raises(
-        PluginError, match=r"decoder 'pgp' is registered twice.*PGPDecoder by plugin 'pgp' from predzoo 0.1.0"
+    with pytest.warns(
+        PluginWarning, match=r"decoder 'pgp' of plugin 'evil' from predzoo-evil 1.0 .*set aside.*PGPDecoder"
     ):
-        get_decoder_cls("pgp")
+        assert get_decoder_cls("pgp").__module__ == "predzoo_plugins.decoders.pgp"
 
 
 def test_misspelt_hook_and_bad_arguments_are_blamed_on_the_plugin(site):
@@ -265,10 +269,10 @@ def test_a_hook_returning_a_non_decoder_is_named(site):
             return [int]
     """
     fake_distribution(site, "predzoo-bad", {"bad": "predzoo_bad"}, {"predzoo_bad": bad})
-    with pytest.raises(
-        PluginError, match=r"plugin 'bad' from predzoo-bad 1\.0.*not a predzoo\.Decoder subclass"
+    with pytest.warns(
+        PluginWarning, match=r"plugin 'bad' from predzoo-bad 1\.0.*not a predzoo\.Decoder subclass"
     ):
-        list_decoders()
+        assert list_decoders() == BUILTIN_DECODERS
 
 
 # --- registry.toml ------------------------------------------------------------------------------------

@@ -525,7 +525,7 @@ def test_interrupted_write_leaves_nothing(tmp_path: Path, monkeypatch: pytest.Mo
     def fail(*args: object) -> None:
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(nw, "_write_basemap", fail)
+    monkeypatch.setattr(nw.tables, "_write_basemap", fail)
     with pytest.raises(KeyboardInterrupt):
         _write(tmp_path, fx.fixture_map(), fx.fixture_scenes())
     assert list(tmp_path.iterdir()) == []

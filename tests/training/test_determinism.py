@@ -71,7 +71,7 @@ def test_train_runs_with_deterministic_kernels_and_restores_the_setting():
 
     def fake(*args, **kwargs):
         seen["inside"] = torch.are_deterministic_algorithms_enabled()
-        # without the NaN fill of new tensors, which deterministic mode adds by default (issue 10)
+        # without the NaN fill of new tensors, which deterministic mode adds by default
         seen["fill"] = torch.utils.deterministic.fill_uninitialized_memory
         return "done"
 
@@ -137,7 +137,7 @@ def test_no_tensor_is_read_before_it_is_written(decoder):
 )
 def test_the_trainers_optimiser_steps_as_torchs_default_does(optimizer, default):
     """Finished leaderboard runs are reused by config digest, so the optimiser's implementation must not
-    change their bits: predzoo's ``foreach`` Adam / AdamW (issue 10) against torch's default loop over
+    change their bits: predzoo's ``foreach`` Adam / AdamW against torch's default loop over
     the parameters."""
     from predzoo.data.batch import collate
     from predzoo.registry import build_predictor

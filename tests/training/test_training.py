@@ -263,7 +263,7 @@ def test_a_checkpoint_without_the_lane_yaw_marker_warns_and_one_of_another_conve
 
 @pytest.mark.parametrize(("device", "pinned"), [("cpu", False), ("cuda", True)])
 def test_batches_are_pinned_for_a_gpu_only(caches, tmp_path, monkeypatch, device, pinned):
-    """Pinned host memory makes the trainer's non-blocking copies to a GPU asynchronous (issue 10); on the
+    """Pinned host memory makes the trainer's non-blocking copies to a GPU asynchronous; on the
     CPU it would only cost a copy. Checked on the loaders ``train`` builds (no GPU needed here)."""
     import predzoo.training.trainer as trainer
 

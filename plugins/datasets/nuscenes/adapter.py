@@ -193,8 +193,8 @@ class NuScenesAdapter(DatasetAdapter):
     def build(self, token: str) -> tuple[SceneSample, Counter]:
         """The sample for ``instance_sample`` token, and notes to count (see :func:`~predzoo.data.scene.history_features`).
 
-        Raises :class:`SkipSample` for a target that cannot be used (no annotation, short or non-finite
-        future, no lane node within the extent).
+        Raises :class:`SkipSample` for a target that cannot be used (no annotation, a non-finite present
+        pose, a short or non-finite future, no lane node within the extent).
         """
         cfg, idx = self.scene, self.index
         try:
@@ -205,6 +205,8 @@ class NuScenesAdapter(DatasetAdapter):
         if row is None:
             raise SkipSample("no_annotation", token)
 
+        if not (np.isfinite(idx.xy[row]).all() and np.isfinite(idx.yaw[row])):
+            raise SkipSample("non_finite_pose", "its present pose in sample_annotation is not finite")
         frame = AgentFrame(idx.xy[row], float(idx.yaw[row]))
         future = frame.to_local(idx.xy[idx.future_rows(row, cfg.future_seconds, cfg.frequency_hz)])
         if future.shape[0] < cfg.future_steps:

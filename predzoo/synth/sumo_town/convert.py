@@ -39,7 +39,9 @@ class Poses:
 
 
 def to_poses(fcd: Fcd, offset: np.ndarray) -> Poses:
-    """Front-bumper FCD to box centres (SUMO-NOTES §6): yaw = radians(90 − angle), centre = front − L/2·heading."""
+    """FCD poses to box centres: SUMO's FCD ``x, y`` is the front bumper's centre and ``angle`` is in
+    navigational degrees (0 along +y, clockwise), so yaw = radians(90 − angle) and centre = front −
+    L/2·heading (a person's ``x, y`` is taken as its centre)."""
     vtypes = [ALL_TYPES.get(str(t), _DEFAULT_CAR) for t in fcd.types]
     half_len = np.array([0.0 if v.vclass == "pedestrian" else v.length / 2.0 for v in vtypes])[fcd.agent]
     yaw = wrap_angle(np.radians(90.0 - fcd.angle))

@@ -46,7 +46,8 @@ def _car(id_: str, p: float, length: float, width: float, height: float, **attrs
     return VType(id_, "passenger", "vehicle.car", length, width, height, p, attrs)
 
 
-#: the vehicle mix; probabilities sum to 1. ``tau`` stays ≥ the 0.5 s step (SUMO-NOTES §4).
+#: the vehicle mix; probabilities sum to 1. ``tau`` stays ≥ the 0.5 s step: sumo warns about a
+#: reaction time shorter than its step length.
 VEHICLE_TYPES: tuple[VType, ...] = (
     _car("car_calm", 0.30, 4.5, 1.8, 1.5, speedFactor="normc(0.92,0.08,0.6,1.15)", sigma="0.3",
          tau="1.4", lcSpeedGain="0.4", lcAssertive="0.8", lcKeepRight="1.5"),

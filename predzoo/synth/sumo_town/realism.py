@@ -17,10 +17,16 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import shapely
+
+if TYPE_CHECKING:
+    from nuscenes import NuScenes
+    from nuscenes.prediction import PredictHelper
 
 SPLITS = ("train", "train_val", "val")
 MANOEUVRES = ("straight", "left_turn", "right_turn", "lane_change", "stop_or_start")
@@ -63,94 +69,32 @@ def realism_report(dataroot: str | Path, version: str = "v1.0-trainval", max_sam
     """Figures for the docs and the tests; ``max_samples`` caps the manoeuvre count (evenly strided)."""
     from nuscenes import NuScenes
     from nuscenes.eval.prediction.splits import get_prediction_challenge_split
-    from nuscenes.map_expansion.map_api import NuScenesMap
     from nuscenes.prediction import PredictHelper
 
     dataroot = str(dataroot)
     nusc = NuScenes(version=version, dataroot=dataroot, verbose=False)
-    helper = PredictHelper(nusc)
+    anns = _count_annotations(nusc)
+    on_drivable, share_on_drivable = _vehicles_on_drivable(dataroot, anns.vehicles_by_map)
 
-    # --- vehicles on the drivable area, per map -----------------------------------------------------------
-    location_of_scene = {s["token"]: nusc.get("log", s["log_token"])["location"] for s in nusc.scene}
-    location_of_sample = {s["token"]: location_of_scene[s["scene_token"]] for s in nusc.sample}
-    by_map: dict[str, list[tuple[float, float]]] = {}
-    categories: Counter[str] = Counter()
-    ped_instances: set[str] = set()
-    samples_with_ped: set[str] = set()
-    for ann in nusc.sample_annotation:
-        cat = ann["category_name"]
-        categories[cat] += 1
-        if cat.startswith("vehicle"):
-            by_map.setdefault(location_of_sample[ann["sample_token"]], []).append(ann["translation"][:2])
-        elif cat.startswith("human.pedestrian"):
-            ped_instances.add(ann["instance_token"])
-            samples_with_ped.add(ann["sample_token"])
-    on_drivable: dict[str, float] = {}
-    total_on, total = 0, 0
-    for map_name in sorted(by_map):
-        nmap = NuScenesMap(dataroot=dataroot, map_name=map_name)
-        polys = [nmap.extract_polygon(tok) for rec in nmap.drivable_area for tok in rec["polygon_tokens"]]
-        area = shapely.unary_union(polys)
-        shapely.prepare(area)
-        xy = np.asarray(by_map[map_name], dtype=np.float64)
-        inside = shapely.intersects_xy(area, xy[:, 0], xy[:, 1])
-        on_drivable[map_name] = float(inside.mean())
-        total_on += int(inside.sum())
-        total += len(xy)
-
-    # --- prediction splits and the manoeuvre mix -----------------------------------------------------------
     split_tokens = {s: get_prediction_challenge_split(s, dataroot=dataroot) for s in SPLITS}
     scenes_of = {}
     for split, tokens in split_tokens.items():
         scenes_of[split] = len({nusc.get("sample", t.split("_")[1])["scene_token"] for t in tokens})
     every = [t for s in SPLITS for t in split_tokens[s]]
     stride = max(1, math.ceil(len(every) / max_samples)) if every else 1
-    mix: Counter[str] = Counter()
-    detail: Counter[str] = Counter()
-    for token in every[::stride]:
-        inst, sample = token.split("_")
-        fut = helper.get_future_for_agent(inst, sample, 6, in_agent_frame=True)
-        if len(fut) < 2:
-            continue
-        recs = helper.get_future_for_agent(inst, sample, 6, in_agent_frame=True, just_xy=False)
-        ann = helper.get_sample_annotation(inst, sample)
-        dyaw = _yaw(recs[-1]["rotation"]) - _yaw(ann["rotation"])
-        dyaw = math.atan2(math.sin(dyaw), math.cos(dyaw))
-        v0 = helper.get_velocity_for_agent(inst, sample)
-        cls, det = classify_manoeuvre(np.asarray(fut), dyaw, float(v0))
-        mix[cls] += 1
-        detail[det] += 1
+    mix, detail = _manoeuvre_mix(PredictHelper(nusc), every[::stride])
     n_mix = sum(mix.values())
+    built, found, at_start, one_out = _traversal_counts(dataroot, version, every[::stride])
 
-    # --- ground-truth traversals, through predzoo's own adapter (the path training uses) -----------------
-    from predzoo.data.adapter import DEFAULT_DATASET
-    from predzoo.data.scene import SkipSample
-    from predzoo.registry import open_dataset
-
-    adapter = open_dataset(DEFAULT_DATASET, dataroot, version=version)
-    built = found = at_start = one_out = 0
-    for token in every[::stride]:
-        try:
-            sample, _ = adapter.build(token)
-        except SkipSample:
-            continue
-        built += 1
-        seq, gt = sample.gt_node_seq, sample.gt_edges
-        found += seq.size > 0
-        # sampled traversals begin at a start node: a ground truth that does not supervises a choice
-        # that sampling never makes
-        at_start += seq.size > 0 and bool(np.isin(seq[0], sample.start_nodes))
-        one_out += np.unique(gt[:, 0]).size == gt.shape[0] if gt.size else True
-
-    ped_ann = sum(v for k, v in categories.items() if k.startswith("human.pedestrian"))
+    ped_ann = sum(v for k, v in anns.categories.items() if k.startswith("human.pedestrian"))
     report = {
         "dataroot": dataroot,
         "version": version,
         "scenes": len(nusc.scene),
         "samples": len(nusc.sample),
         "annotations": len(nusc.sample_annotation),
-        "categories": dict(sorted(categories.items())),
-        "vehicles_on_drivable": total_on / total if total else float("nan"),
+        "categories": dict(sorted(anns.categories.items())),
+        "vehicles_on_drivable": share_on_drivable,
         "vehicles_on_drivable_per_map": on_drivable,
         "prediction_samples": {s: len(t) for s, t in split_tokens.items()},
         "prediction_scenes": scenes_of,
@@ -163,8 +107,10 @@ def realism_report(dataroot: str | Path, version: str = "v1.0-trainval", max_sam
         "traversal_starts_at_start_node": at_start / found if found else float("nan"),
         "traversal_one_out_edge_per_node": one_out / built if built else float("nan"),
         "pedestrian_annotations": ped_ann,
-        "pedestrian_instances": len(ped_instances),
-        "samples_with_pedestrians": len(samples_with_ped) / len(nusc.sample) if nusc.sample else 0.0,
+        "pedestrian_instances": len(anns.pedestrian_instances),
+        "samples_with_pedestrians": (
+            len(anns.samples_with_pedestrians) / len(nusc.sample) if nusc.sample else 0.0
+        ),
     }  # fmt: skip
     report["checks"] = {
         "vehicles_on_drivable>=0.99": report["vehicles_on_drivable"] >= THRESHOLDS["vehicles_on_drivable"],
@@ -175,6 +121,99 @@ def realism_report(dataroot: str | Path, version: str = "v1.0-trainval", max_sam
         "splits_non_empty": all(len(t) > 0 for t in split_tokens.values()),
     }
     return report
+
+
+@dataclass
+class _Annotations:
+    """What one pass over the annotations gathers."""
+
+    vehicles_by_map: dict[str, list[tuple[float, float]]] = field(default_factory=dict)
+    categories: Counter[str] = field(default_factory=Counter)
+    pedestrian_instances: set[str] = field(default_factory=set)
+    samples_with_pedestrians: set[str] = field(default_factory=set)
+
+
+def _count_annotations(nusc: NuScenes) -> _Annotations:
+    """Annotations per category, vehicle positions per map, and which tracks and samples have pedestrians."""
+    location_of_scene = {s["token"]: nusc.get("log", s["log_token"])["location"] for s in nusc.scene}
+    location_of_sample = {s["token"]: location_of_scene[s["scene_token"]] for s in nusc.sample}
+    out = _Annotations()
+    for ann in nusc.sample_annotation:
+        cat = ann["category_name"]
+        out.categories[cat] += 1
+        if cat.startswith("vehicle"):
+            location = location_of_sample[ann["sample_token"]]
+            out.vehicles_by_map.setdefault(location, []).append(ann["translation"][:2])
+        elif cat.startswith("human.pedestrian"):
+            out.pedestrian_instances.add(ann["instance_token"])
+            out.samples_with_pedestrians.add(ann["sample_token"])
+    return out
+
+
+def _vehicles_on_drivable(
+    dataroot: str, by_map: dict[str, list[tuple[float, float]]]
+) -> tuple[dict[str, float], float]:
+    """The share of vehicle positions inside the drivable area, per map and over all of them."""
+    from nuscenes.map_expansion.map_api import NuScenesMap
+
+    on_drivable: dict[str, float] = {}
+    total_on, total = 0, 0
+    for map_name in sorted(by_map):
+        nmap = NuScenesMap(dataroot=dataroot, map_name=map_name)
+        polys = [nmap.extract_polygon(tok) for rec in nmap.drivable_area for tok in rec["polygon_tokens"]]
+        area = shapely.unary_union(polys)
+        shapely.prepare(area)
+        xy = np.asarray(by_map[map_name], dtype=np.float64)
+        inside = shapely.intersects_xy(area, xy[:, 0], xy[:, 1])
+        on_drivable[map_name] = float(inside.mean())
+        total_on += int(inside.sum())
+        total += len(xy)
+    return on_drivable, total_on / total if total else float("nan")
+
+
+def _manoeuvre_mix(helper: PredictHelper, tokens: list[str]) -> tuple[Counter[str], Counter[str]]:
+    """The manoeuvre classes of the prediction targets' 6 s futures, and the same with stop_or_start split."""
+    mix: Counter[str] = Counter()
+    detail: Counter[str] = Counter()
+    for token in tokens:
+        inst, sample = token.split("_")
+        fut = helper.get_future_for_agent(inst, sample, 6, in_agent_frame=True)
+        if len(fut) < 2:
+            continue
+        recs = helper.get_future_for_agent(inst, sample, 6, in_agent_frame=True, just_xy=False)
+        ann = helper.get_sample_annotation(inst, sample)
+        dyaw = _yaw(recs[-1]["rotation"]) - _yaw(ann["rotation"])
+        dyaw = math.atan2(math.sin(dyaw), math.cos(dyaw))
+        v0 = helper.get_velocity_for_agent(inst, sample)
+        cls, det = classify_manoeuvre(np.asarray(fut), dyaw, float(v0))
+        mix[cls] += 1
+        detail[det] += 1
+    return mix, detail
+
+
+def _traversal_counts(dataroot: str, version: str, tokens: list[str]) -> tuple[int, int, int, int]:
+    """Of the targets predzoo's adapter builds (the path training uses): how many were built, how many
+    have a ground-truth traversal, how many of those start at a start node, and how many take one
+    out-edge per visited node."""
+    from predzoo.data.adapter import DEFAULT_DATASET
+    from predzoo.data.scene import SkipSample
+    from predzoo.registry import open_dataset
+
+    adapter = open_dataset(DEFAULT_DATASET, dataroot, version=version)
+    built = found = at_start = one_out = 0
+    for token in tokens:
+        try:
+            sample, _ = adapter.build(token)
+        except SkipSample:
+            continue
+        built += 1
+        seq, gt = sample.gt_node_seq, sample.gt_edges
+        found += seq.size > 0
+        # sampled traversals begin at a start node: a ground truth that does not supervises a choice
+        # that sampling never makes
+        at_start += seq.size > 0 and bool(np.isin(seq[0], sample.start_nodes))
+        one_out += np.unique(gt[:, 0]).size == gt.shape[0] if gt.size else True
+    return built, found, at_start, one_out
 
 
 def format_report(report: dict) -> str:
