@@ -18,7 +18,8 @@ from typing import Any
 import torch
 
 from predzoo.data.adapter import DEFAULT_DATASET, DatasetAdapter
-from predzoo.data.cache import prepare, read_manifest
+from predzoo.data.cache import prepare
+from predzoo.data.manifest import read_manifest
 from predzoo.registry import get_dataset_cls, open_dataset
 from predzoo.scene_config import SceneConfig
 

@@ -18,8 +18,10 @@ from pathlib import Path
 import pytest
 
 from predzoo.cli import main
-from predzoo.data.cache import MANIFEST, MARKER, cache_dataset, prepare, read_manifest
+from predzoo.data.cache import prepare
+from predzoo.data.cache_folder import MARKER
 from predzoo.data.dataset import CacheDataset
+from predzoo.data.manifest import MANIFEST, cache_dataset, read_manifest
 from predzoo.errors import CacheError, DatarootError, PluginError, StorageError
 from predzoo.registry import (
     catalog,

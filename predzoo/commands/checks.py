@@ -53,7 +53,7 @@ def check_dataroot_folder(dataroot: Path | None) -> None:
 def check_cache_dataset(flag: str | None, cache: Path) -> str:
     """The dataset ``cache`` was prepared from (its manifest says); ``--dataset``, when given, only checks
     it, so a nuScenes command never scores an AV2 cache by the nuScenes rules or the other way round."""
-    from predzoo.data.cache import cache_dataset
+    from predzoo.data.manifest import cache_dataset
 
     if flag is not None:
         check_dataset(flag)

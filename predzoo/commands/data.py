@@ -93,7 +93,8 @@ def synth_progress(bar: Progress, task: int):
 
 def run_prepare(args: argparse.Namespace) -> int:
     from predzoo.commands.checks import check_dataset, check_split
-    from predzoo.data.cache import check_cache_folder, prepare
+    from predzoo.data.cache import prepare
+    from predzoo.data.cache_folder import check_cache_folder
     from predzoo.registry import get_dataset_cls, open_dataset
 
     check_dataset(args.dataset)

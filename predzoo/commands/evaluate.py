@@ -102,8 +102,8 @@ def evaluate_command(args: argparse.Namespace) -> int:
     """Score the run on the cache by the code path of ``predzoo run`` (predzoo's metrics, and with
     ``--dataroot`` the maps' and the dataset's own benchmark metrics); writes nothing into the run."""
     from predzoo.checkpoints import load_model
-    from predzoo.data.cache import read_manifest
     from predzoo.data.dataset import CacheDataset
+    from predzoo.data.manifest import read_manifest
     from predzoo.evaluation.metrics import format_table, json_metrics
     from predzoo.evaluation.scoring import score
     from predzoo.pipeline import DataSource, scoring_maps

@@ -16,10 +16,7 @@ leaves the folder as it found it.
 
 from __future__ import annotations
 
-import contextlib
-import fcntl
 import hashlib
-import json
 import multiprocessing as mp
 import os
 import socket
@@ -29,23 +26,15 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from predzoo.data.adapter import DEFAULT_DATASET, DatasetAdapter
+from predzoo.data.adapter import DatasetAdapter
+from predzoo.data.cache_folder import claim_folder
+from predzoo.data.manifest import read_manifest, write_manifest
 from predzoo.data.scene import SkipSample
-from predzoo.data.shards import atomic_write, file_digest, temporary_writer, write_shard
-from predzoo.errors import CacheError
+from predzoo.data.shards import file_digest, temporary_writer, write_shard
 from predzoo.scene_config import SceneConfig
 from predzoo.schema import SceneSample
 
-MANIFEST = "manifest.json"
-#: marks a folder as a cache that ``prepare`` made (so it may replace the shards and manifest there);
-#: a running prepare holds it locked
-MARKER = ".predzoo-cache"
-#: what every manifest predzoo writes holds, and what each of its shard entries holds
-MANIFEST_KEYS = ("key", "shards", "config")
-SHARD_ENTRY_KEYS = ("samples", "bytes", "digest")
 CHUNK = 32  # tokens per worker task: small enough for a smooth progress bar
-#: how often a prepare tries to lock a marker that other prepares keep removing (they made it, then failed)
-LOCK_ATTEMPTS = 20
 
 #: the adapter a forked worker uses (set in the parent just before the pool starts)
 _WORKER_ADAPTER: DatasetAdapter | None = None
@@ -95,184 +84,6 @@ def _skip_example(token: str, detail: str) -> str:
 
 def _tokens_digest(tokens: Sequence[str]) -> str:
     return hashlib.sha256("\n".join(tokens).encode()).hexdigest()[:16]
-
-
-_JSON_KINDS = {list: "an array", str: "a string", int: "a number", float: "a number", bool: "a boolean"}
-
-
-def manifest_problem(manifest: object) -> str | None:
-    """What keeps parsed JSON from being a predzoo cache manifest, in words; None when nothing does."""
-    if not isinstance(manifest, dict):
-        return f"it holds {_JSON_KINDS.get(type(manifest), 'null')}, not an object"
-    missing = [k for k in MANIFEST_KEYS if k not in manifest]
-    if missing:
-        return f"it lacks {', '.join(missing)}"
-    for k in MANIFEST_KEYS:
-        if not isinstance(manifest[k], dict):
-            return f"its {k} is not an object"
-    for name, entry in manifest["shards"].items():
-        if not isinstance(entry, dict) or any(k not in entry for k in SHARD_ENTRY_KEYS):
-            return f"its entry of {name} lacks one of {', '.join(SHARD_ENTRY_KEYS)}"
-    return None
-
-
-def read_manifest(out: str | Path) -> dict | None:
-    """The manifest of cache ``out``; None where there is none, a one-line ``CacheError`` where it is
-    damaged or not predzoo's."""
-    path = Path(out) / MANIFEST
-    if not path.is_file():
-        return None
-    try:
-        manifest = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise CacheError(f"{path} is corrupt ({exc}); delete {out} and prepare again") from exc
-    problem = manifest_problem(manifest)
-    if problem is not None:
-        raise CacheError(
-            f"{path} is not a predzoo cache manifest ({problem}); prepare the cache again into a folder of its own"
-        )
-    return manifest
-
-
-def cache_dataset(out: str | Path) -> str:
-    """The dataset a cache was prepared from, so commands that read a cache need no ``--dataset``.
-
-    Its manifest key names it (``dataset``) for every dataset whose adapter gives a
-    :meth:`~predzoo.data.adapter.DatasetAdapter.key_tag`; a key without it is the default dataset's.
-    """
-    manifest = read_manifest(Path(out))
-    if manifest is None:
-        raise CacheError(f"{out} holds no manifest: run `predzoo data prepare` first")
-    return str(manifest["key"].get("dataset", DEFAULT_DATASET))
-
-
-def _write_manifest(out: Path, manifest: dict) -> None:
-    tmp = out / f".{MANIFEST}.tmp"
-    with atomic_write(out / MANIFEST, tmp, "cache manifest"):
-        tmp.write_text(json.dumps(manifest, indent=1, sort_keys=True))
-
-
-# -- whose folder, and who writes it now -------------------------------------------------------------
-
-
-def _made_by_predzoo(out: Path) -> bool:
-    """The folder holds the marker, or (a cache of a predzoo that wrote none) a predzoo manifest."""
-    if (out / MARKER).is_file():
-        return True
-    try:
-        return read_manifest(out) is not None
-    except CacheError:
-        return False
-
-
-def check_cache_folder(out: Path) -> None:
-    """Refuse ``out`` unless it is missing, empty or a cache predzoo made: ``prepare`` deletes and
-    replaces shards and the manifest, which it must never do in a folder of someone else's."""
-    if out.exists() and not out.is_dir():
-        raise CacheError(f"cache folder {out} exists and is not a folder; refusing to touch it")
-    if out.is_dir() and any(out.iterdir()) and not _made_by_predzoo(out):
-        raise CacheError(
-            f"{out} is not empty and is not a predzoo cache (no {MARKER} or predzoo {MANIFEST}); "
-            "refusing to write into it (prepare into another folder, or empty this one)"
-        )
-
-
-class _FolderClaim:
-    """A prepare's lock on its folder (an open, locked marker), and what this run created to take it,
-    so that a run that stops before its first write leaves the folder as it found it."""
-
-    def __init__(self, out: Path, fd: int, made_folder: bool, made_marker: bool) -> None:
-        self.out, self.fd = out, fd
-        self.made_folder, self.made_marker = made_folder, made_marker
-        #: set once the run writes: from then on the folder is the cache, whatever happens
-        self.started = False
-
-    def release(self) -> None:
-        if not self.started:
-            if self.made_marker:
-                (self.out / MARKER).unlink(missing_ok=True)
-            if self.made_folder:
-                with contextlib.suppress(OSError):
-                    self.out.rmdir()
-        os.close(self.fd)
-
-
-@contextlib.contextmanager
-def _claim_folder(out: Path, on_wait: Callable[[str], None] | None) -> Iterator[_FolderClaim]:
-    """Check that ``out`` may be written, create it and its marker if need be, and hold the marker's lock.
-
-    The lock is ``flock`` on the marker; a marker that another prepare removed while this one waited
-    for it (that one made it and then failed) is a different file from the one now at its path, so the
-    claim starts over.
-    """
-    marker = out / MARKER
-    for _ in range(LOCK_ATTEMPTS):
-        check_cache_folder(out)
-        made_folder = not out.is_dir()
-        out.mkdir(parents=True, exist_ok=True)
-        try:
-            fd, made_marker = _open_marker(marker)
-        except FileNotFoundError:  # the folder went away with another prepare's failure
-            continue
-        try:
-            _lock(fd, out, on_wait)
-            same = _same_file(fd, marker)
-        except BaseException:
-            os.close(fd)
-            raise
-        if not same:
-            os.close(fd)
-            continue
-        _write_holder(fd)
-        claim = _FolderClaim(out, fd, made_folder, made_marker)
-        try:
-            yield claim
-        finally:
-            claim.release()
-        return
-    raise CacheError(f"could not lock {marker}: other prepares keep removing it")
-
-
-def _open_marker(marker: Path) -> tuple[int, bool]:
-    try:
-        return os.open(marker, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644), True
-    except FileExistsError:
-        return os.open(marker, os.O_RDWR), False
-
-
-def _lock(fd: int, out: Path, on_wait: Callable[[str], None] | None) -> None:
-    """Lock the marker; while another prepare holds it, say so through ``on_wait`` and wait for it."""
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        return
-    except BlockingIOError:
-        pass
-    except OSError as exc:
-        raise CacheError(f"cannot lock {out / MARKER} ({exc.strerror}); prepare on a local disk") from exc
-    if on_wait is not None:
-        on_wait(f"another prepare ({_holder(fd)}) is writing {out}; waiting for it to finish")
-    fcntl.flock(fd, fcntl.LOCK_EX)
-
-
-def _same_file(fd: int, path: Path) -> bool:
-    try:
-        now = os.stat(path)
-    except FileNotFoundError:
-        return False
-    held = os.fstat(fd)
-    return (held.st_dev, held.st_ino) == (now.st_dev, now.st_ino)
-
-
-def _write_holder(fd: int) -> None:
-    """The marker's text: what it is, and who holds it (for the message of a prepare that waits)."""
-    text = f"predzoo cache: `predzoo data prepare` may rewrite this folder\npid {os.getpid()} on {socket.gethostname()}\n"
-    os.ftruncate(fd, 0)
-    os.pwrite(fd, text.encode(), 0)
-
-
-def _holder(fd: int) -> str:
-    lines = os.pread(fd, 512, 0).decode(errors="replace").splitlines()
-    return lines[-1] if lines and lines[-1].startswith("pid ") else "pid unknown"
 
 
 # -- the run -------------------------------------------------------------------------------------------
@@ -363,7 +174,7 @@ def prepare(
     if limit is not None:
         tokens = tokens[:limit]
     summary = PrepareSummary(out=out)
-    with _claim_folder(out, on_wait) as claim:
+    with claim_folder(out, on_wait) as claim:
         plan = _plan(out, cache_key(adapter, split, tokens, shard_size), adapter.scene, tokens, shard_size)
         for entry in plan.reused:
             summary.shards_reused += 1
@@ -382,11 +193,11 @@ def prepare(
         for old in plan.stale:
             old.unlink(missing_ok=True)
         plan.manifest["complete"] = not plan.todo
-        _write_manifest(out, plan.manifest)
+        write_manifest(out, plan.manifest)
         _build_shards(adapter, out, plan, summary, workers, done, progress)
         plan.manifest["complete"] = True
         plan.manifest["samples"] = summary.written
-        _write_manifest(out, plan.manifest)
+        write_manifest(out, plan.manifest)
         remove_stale_temporaries(out)
     summary.seconds = time.perf_counter() - t0
     return summary
@@ -413,7 +224,7 @@ def _build_shards(
             name = _shard_name(plan.todo[pos])
             entry = _finish_shard(out / name, results)
             plan.manifest["shards"][name] = entry
-            _write_manifest(out, plan.manifest)
+            write_manifest(out, plan.manifest)
             summary.shards_built += 1
             _count(summary, entry)
             done += len(plan.shards[plan.todo[pos]])

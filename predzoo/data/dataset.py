@@ -9,7 +9,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from predzoo.data.batch import collate, flip_horizontal
-from predzoo.data.cache import MANIFEST, read_manifest
+from predzoo.data.manifest import MANIFEST, read_manifest
 from predzoo.data.shards import ShardReader, file_digest
 from predzoo.errors import CacheError
 from predzoo.scene_config import SceneConfig

@@ -11,8 +11,9 @@ import pytest
 
 from predzoo.cli import main
 from predzoo.data.adapter import DEFAULT_DATASET
-from predzoo.data.cache import MANIFEST, prepare
+from predzoo.data.cache import prepare
 from predzoo.data.dataset import CacheDataset, make_loader
+from predzoo.data.manifest import MANIFEST
 from predzoo.errors import CacheError
 from predzoo.registry import open_dataset
 from predzoo.scene_config import SceneConfig
@@ -179,7 +180,8 @@ def test_a_prepare_deletes_the_half_written_shards_of_killed_writers_only(tmp_pa
     import subprocess
     import sys
 
-    from predzoo.data.cache import MARKER, STALE_TEMPORARY_SECONDS
+    from predzoo.data.cache import STALE_TEMPORARY_SECONDS
+    from predzoo.data.cache_folder import MARKER
 
     out = tmp_path / "c"
     out.mkdir()
