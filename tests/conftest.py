@@ -1,10 +1,12 @@
-"""Shared fixtures: the known-geometry dataroot, written once per test session, and its adapter."""
+"""Shared fixtures: the known-geometry dataroot, written once per test session, its adapter, and the
+caches of its two splits."""
 
 from __future__ import annotations
 
 import pytest
 from predzoo_plugins.datasets.nuscenes.adapter import NuScenesAdapter
 
+from predzoo.data.cache import prepare
 from predzoo.synth.fixture import VERSION, write_fixture
 
 
@@ -16,3 +18,12 @@ def fixture_root(tmp_path_factory):
 @pytest.fixture(scope="session")
 def adapter(fixture_root):
     return NuScenesAdapter(fixture_root, VERSION)
+
+
+@pytest.fixture(scope="session")
+def fixture_caches(adapter, tmp_path_factory):
+    """The fixture's ``mini_train`` and ``mini_val`` caches, prepared once (tests only read them)."""
+    root = tmp_path_factory.mktemp("caches")
+    prepare(adapter, "mini_train", root / "train")
+    prepare(adapter, "mini_val", root / "val")
+    return root / "train", root / "val"

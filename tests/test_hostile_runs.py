@@ -21,7 +21,6 @@ import torch
 
 from predzoo.checkpoints import BEST, LAST, build_model, load_checkpoint, load_model, plain_data, save_atomic
 from predzoo.cli import main
-from predzoo.data.cache import prepare
 from predzoo.errors import CheckpointError, StorageError, TrainingError
 from predzoo.evaluation.metrics import displacement_metrics, nearest_lanes
 from predzoo.model.predictor import Predictor
@@ -43,11 +42,8 @@ TINY = RunConfig(
 
 
 @pytest.fixture(scope="module")
-def caches(adapter, tmp_path_factory):
-    root = tmp_path_factory.mktemp("caches")
-    prepare(adapter, "mini_train", root / "train")
-    prepare(adapter, "mini_val", root / "val")
-    return root / "train", root / "val"
+def caches(fixture_caches):
+    return fixture_caches
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,6 @@ from PIL import Image
 
 from predzoo.checkpoints import BEST, LAST, load_checkpoint
 from predzoo.cli import main
-from predzoo.data.cache import prepare
 from predzoo.data.dataset import make_loader
 from predzoo.errors import PluginError, PredzooError
 from predzoo.run_config import RunConfig
@@ -35,12 +34,8 @@ TINY = RunConfig(
 
 
 @pytest.fixture(scope="module")
-def caches(fixture_root, adapter, tmp_path_factory):
-    root = tmp_path_factory.mktemp("caches")
-    train_dir, val_dir = root / "train", root / "val"
-    prepare(adapter, "mini_train", train_dir)
-    prepare(adapter, "mini_val", val_dir)
-    return train_dir, val_dir
+def caches(fixture_caches):
+    return fixture_caches
 
 
 @pytest.fixture(scope="module")
