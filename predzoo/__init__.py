@@ -17,6 +17,8 @@ _EXPORTS = {
     "SceneConfig": "predzoo.scene_config",
     "SceneSample": "predzoo.schema",
     "DatasetAdapter": "predzoo.data.adapter",
+    "SubmissionFormat": "predzoo.data.adapter",
+    "SkipSample": "predzoo.data.scene",
     "hookimpl": "predzoo.hookspecs",
     "Decoder": "predzoo.model",
     "EncoderDims": "predzoo.model",

@@ -40,7 +40,10 @@ def _debug(args: argparse.Namespace) -> bool:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="predzoo", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="predzoo",
+        description="predzoo: a plug-in zoo of lane-graph trajectory predictors (PGP and its ablations).",
+    )
     parser.add_argument("--version", action="version", version=f"predzoo {__version__}")
     parser.add_argument(
         "--debug", action="store_true", help=f"show tracebacks instead of one-line errors (or {DEBUG_ENV}=1)"

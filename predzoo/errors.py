@@ -25,10 +25,6 @@ class PluginError(PredzooError):
     """An unknown plugin name, a plugin that fails to import, or a broken preset."""
 
 
-class SettingError(PredzooError, ValueError):
-    """An environment variable that predzoo reads holds a value it does not know."""
-
-
 class CheckpointError(PredzooError):
     """A checkpoint that is missing, damaged, more than tensors and plain data, or of another model."""
 

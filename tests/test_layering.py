@@ -13,6 +13,9 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "predzoo"
+#: what the core imports when it takes a name other than ``__version__`` from ``predzoo`` itself: the
+#: facade re-exports the plugin API from every floor, so only plugins (and users) may use it
+FACADE = "predzoo (its re-exports)"
 
 
 def _modules() -> dict[str, Path]:
@@ -34,16 +37,27 @@ def _imports(path: Path, mods: dict[str, Path]) -> set[str]:
         for sub in ast.walk(node)
     }
     found: set[str] = set()
+    here = path.relative_to(PACKAGE.parent).with_suffix("").parts
+    package = here[:-1]  # a module's package, or the package an ``__init__`` is
     for node in ast.walk(tree):
         if id(node) in type_only:
             continue
-        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("predzoo"):
+        if isinstance(node, ast.ImportFrom) and node.level:  # relative: resolved against this package
+            base = ".".join(package[: len(package) - node.level + 1])
+            module = f"{base}.{node.module}" if node.module else base
+            found.update(f"{module}.{a.name}" if f"{module}.{a.name}" in mods else module for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module == "predzoo":
+            # the package root re-exports names from every floor (lazily); only its version is a plain value
+            for a in node.names:
+                sub = f"predzoo.{a.name}"
+                found.add(sub if sub in mods else "predzoo" if a.name == "__version__" else FACADE)
+        elif isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("predzoo"):
             names = [f"{node.module}.{a.name}" for a in node.names]
             found.update(n if n in mods else node.module for n in names)
         elif isinstance(node, ast.Import):
             found.update(a.name for a in node.names if a.name.startswith("predzoo."))
-    out = set()
-    for name in found:
+    out = {FACADE} & found
+    for name in found - {FACADE}:
         while name and name not in mods:
             name = name.rpartition(".")[0]
         if name:
@@ -124,11 +138,14 @@ FLOORS: tuple[tuple[str, ...], ...] = (
     ("predzoo.pipeline",),
     ("predzoo.leaderboard",),
     ("predzoo.commands", "predzoo.cli", "predzoo.__main__"),
+    (FACADE,),
 )
 
 
 def _floor(module: str) -> int:
     """The floor of a module: that of the longest package prefix named in :data:`FLOORS`."""
+    if module == FACADE:
+        return len(FLOORS) - 1
     best, level = "", -1
     for i, names in enumerate(FLOORS):
         for name in names:
@@ -153,6 +170,34 @@ def test_the_floor_check_sees_an_arrow_that_runs_up() -> None:
 
 def test_every_import_runs_down_the_floors() -> None:
     assert upward_imports(_graph()) == []
+
+
+def test_relative_imports_and_the_facade_are_seen(tmp_path) -> None:
+    graph = _graph()
+    assert "predzoo.synth.sumo_town.presets" in graph["predzoo.synth.sumo_town.cli"]  # ``from .presets``
+    assert upward_imports({"predzoo.data.cache": {FACADE}}) == [f"predzoo.data.cache -> {FACADE}"]
+
+
+def test_dataset_readers_import_no_data_maker() -> None:
+    """A plugin's adapter reads data; writers of data (SUMO-town, the nuScenes-format writer) stay apart,
+    imported only inside ``synthesize_sumo_town``, the hook that writes."""
+    plugins = PACKAGE.parent / "plugins"
+    readers = [p for p in plugins.rglob("*.py") if p.name in ("adapter.py", "__init__.py", "submission.py")]
+    found = [
+        f"{p.relative_to(plugins)}: {n.module}"
+        for p in readers
+        for n in ast.parse(p.read_text()).body
+        if isinstance(n, ast.ImportFrom) and (n.module or "").startswith("predzoo.synth")
+    ]
+    assert found == []
+
+
+def test_the_readers_table_list_is_the_writers() -> None:
+    from predzoo_plugins.datasets.nuscenes.adapter import TABLES as read
+
+    from predzoo.synth.nuscenes_format import TABLES as written
+
+    assert read == written
 
 
 def dataset_branches(tree: ast.AST, names: set[str]) -> list[int]:
@@ -198,8 +243,29 @@ def test_the_core_names_no_dataset_in_a_branch() -> None:
     assert found == []
 
 
+HEAVY = ("torch", "torch_geometric", "nuscenes", "matplotlib", "scipy")
+
+
 @pytest.mark.parametrize(
-    "argv", [["--version"], ["--help"], *([c, "--help"] for c in ("run", "train", "data", "leaderboard"))]
+    "argv",
+    [
+        ["--version"],
+        ["--help"],
+        *(
+            [c, "--help"]
+            for c in (
+                "run",
+                "train",
+                "data",
+                "leaderboard",
+                "evaluate",
+                "submit",
+                "show",
+                "checkpoint",
+                "plugins",
+            )
+        ),
+    ],
 )
 def test_the_cli_answers_without_importing_torch(argv: list[str]) -> None:
     """What a CLI start costs is what it imports: ``--version`` and every ``--help`` stay off torch."""
@@ -210,8 +276,23 @@ def test_the_cli_answers_without_importing_torch(argv: list[str]) -> None:
         f"    main({argv!r})\n"
         "except SystemExit:\n"
         "    pass\n"
-        "heavy = sorted(m for m in ('torch', 'torch_geometric', 'nuscenes', 'matplotlib', 'scipy') if m in sys.modules)\n"
+        f"heavy = sorted(m for m in {HEAVY!r} if m in sys.modules)\n"
         "print(json.dumps(heavy), file=sys.stderr)\n"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert json.loads(done.stderr.strip().splitlines()[-1]) == []
+
+
+def test_listing_the_plugins_imports_torch_alone_of_the_heavy_modules() -> None:
+    """Decoders and graph layers are ``nn.Module`` subclasses, so ``predzoo plugins`` needs torch; nothing
+    else heavy (torch-geometric, the devkit, scipy, matplotlib, the data makers) is loaded to list them."""
+    code = (
+        "import json, sys, io, contextlib\n"
+        "from predzoo.cli import main\n"
+        "with contextlib.redirect_stdout(io.StringIO()):\n"
+        "    main(['plugins'])\n"
+        "print(json.dumps(sorted(m for m in sys.modules if m.split('.')[0] in"
+        " ('torch_geometric', 'nuscenes', 'scipy', 'matplotlib') or m.startswith('predzoo.synth'))))\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert json.loads(done.stdout.strip().splitlines()[-1]) == []

@@ -58,9 +58,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     synth = dsub.add_parser("synth", help="simulate the SUMO-town default dataset (nuScenes or AV2 format)")
     synth.add_argument("--out", required=True, type=Path)
     synth.add_argument(
+        "--dataset",
         "--format",
+        dest="dataset",
         default=DEFAULT_DATASET,
-        help=f"a dataset plugin that writes it (default {DEFAULT_DATASET}; av2)",
+        help=f"the dataset plugin whose format it is written in (default {DEFAULT_DATASET}; av2)",
     )
     synth.add_argument("--preset", default="quick", help="quick (first run, CI) or full")
     synth.add_argument("--seed", type=int, default=0)
@@ -172,7 +174,7 @@ def run_synth(args: argparse.Namespace) -> int:
     from predzoo.commands.checks import check_dataset
     from predzoo.synth.sumo_town import check_preset
 
-    check_dataset(args.format)
+    check_dataset(args.dataset)
     try:
         check_preset(args.preset)
     except ValueError as exc:
@@ -182,6 +184,6 @@ def run_synth(args: argparse.Namespace) -> int:
         report = synth_progress(bar, task)
         from predzoo.registry import get_dataset_cls
 
-        root = get_dataset_cls(args.format).synthesize_sumo_town(args.out, args.preset, args.seed, report)
-    console.print(f"SUMO-town dataroot ({args.format} format): {root}")
+        root = get_dataset_cls(args.dataset).synthesize_sumo_town(args.out, args.preset, args.seed, report)
+    console.print(f"SUMO-town dataroot ({args.dataset} format): {root}")
     return 0

@@ -34,6 +34,7 @@ from rich.markdown import Markdown
 from predzoo.commands.checks import check_dataroot_folder, check_leaderboard_args, check_training_args
 from predzoo.commands.data import progress_bar
 from predzoo.commands.run import add_sample_flags, sample_counts
+from predzoo.data.adapter import DEFAULT_DATASET
 from predzoo.errors import PredzooError
 
 if TYPE_CHECKING:
@@ -150,8 +151,8 @@ def _add_data_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dataroot", type=Path, default=None, help="the dataset's dataroot (default: SUMO-town)")
     p.add_argument(
         "--dataset",
-        default="nuscenes",
-        help="nuscenes (the devkit's format) or a dataset plugin: av2; without --dataroot, SUMO-town in its format",
+        default=DEFAULT_DATASET,
+        help=f"a dataset plugin (default {DEFAULT_DATASET}; av2, …); without --dataroot, SUMO-town in its format",
     )
     p.add_argument("--version", default="v1.0-trainval", help="table version under --dataroot")
     p.add_argument(

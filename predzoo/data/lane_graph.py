@@ -19,7 +19,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import shapely
-from scipy.spatial import cKDTree
 
 from predzoo.geometry import polygon_union, wrap_angle
 from predzoo.scene_config import SceneConfig
@@ -181,6 +180,8 @@ def _proximal_edges(
     """
     if xyyaw.shape[0] < 2:
         return np.zeros((0, 2), np.int64)
+    from scipy.spatial import cKDTree  # here, so that listing the dataset plugins stays light
+
     pairs = cKDTree(xyyaw[:, :2]).query_pairs(config.proximal_dist, output_type="ndarray")
     if pairs.size == 0:
         return np.zeros((0, 2), np.int64)

@@ -1,1 +1,1 @@
-"""Scoring predictions: nuScenes leaderboard metrics, diversity metrics and the challenge submission JSON."""
+"""Scoring predictions: the nuScenes leaderboard's metrics, the diversity metrics, the off-road maps."""

@@ -1,5 +1,5 @@
-"""Run a model over a loader and score it: the one evaluation loop that validation, ``run`` and the
-leaderboard share. Deterministic: every batch draws from a generator seeded by (seed, batch index)."""
+"""Run a model over a loader: the prediction loop under validation (the trainer) and scoring
+(:mod:`predzoo.evaluation.scoring`). Deterministic: every batch draws from a generator seeded by (seed, batch index)."""
 
 from __future__ import annotations
 

@@ -5,16 +5,16 @@ The agent frame is the devkit's ``in_agent_frame``: ``local = R(π/2 − yaw) ·
 ``nuscenes.prediction.helper.convert_local_coords_to_global`` written for batches (the same rotation
 angle, ``−(π/2 − yaw)``, so results agree with the devkit to rounding).
 
-:class:`EvalMaps` loads what a map contributes to scoring once per map and keeps it: the union of its
+:class:`EvalMaps` keeps what a map contributes to scoring, computed once per map: the union of its
 drivable-area polygons, prepared for vectorised ``shapely.contains_xy``; the devkit's drivable-area mask
 (:class:`~predzoo.evaluation.raster.DrivableRaster`, only its drivable window, bit-packed); and its
-:class:`MapLaneGraph` with a KD-tree over the lane poses.
+:class:`MapLaneGraph` with a KD-tree over the lane poses. Which files a map comes from is the dataset
+plugin's business (a subclass), not the core's.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from pathlib import Path
 
 import numpy as np
 import shapely
@@ -22,7 +22,7 @@ from scipy.spatial import cKDTree
 
 from predzoo.data.lane_graph import MapLaneGraph
 from predzoo.errors import DatarootError
-from predzoo.evaluation.raster import MAP_DIMS, DrivableRaster
+from predzoo.evaluation.raster import DrivableRaster
 from predzoo.geometry import polygon_union
 from predzoo.scene_config import SceneConfig
 
@@ -64,52 +64,30 @@ def drivable_union(polygons: list[shapely.Geometry]) -> shapely.Geometry:
     return polygon_union(polygons)
 
 
-def drivable_polygons_of(nusc_map: object) -> list[shapely.Geometry]:
-    """Every polygon of every ``drivable_area`` record of a devkit ``NuScenesMap``, in record order."""
-    return [
-        nusc_map.extract_polygon(token)  # type: ignore[attr-defined]
-        for record in nusc_map.drivable_area  # type: ignore[attr-defined]
-        for token in record["polygon_tokens"]
-    ]
-
-
-def drivable_area_of(nusc_map: object) -> shapely.Geometry:
-    """The drivable area of a devkit ``NuScenesMap``: every polygon of every ``drivable_area`` record."""
-    return drivable_union(drivable_polygons_of(nusc_map))
-
-
 class EvalMaps:
     """Per-map scoring geometry, loaded on first use and kept.
 
-    Build it with :meth:`from_adapter` (reuses the adapter's lane graphs), from a dataroot, or from
-    ready geometry (:meth:`from_geometry`, for tests and non-nuScenes maps).
+    The core class holds the geometry and computes what scoring needs from it; where a map's geometry
+    comes from is a dataset plugin's: a subclass implements :meth:`_drivable_polygons` (and optionally
+    :meth:`_canvas`, :meth:`_raster_polygons`, :meth:`_build_lane_graph`), as the nuScenes plugin's
+    ``NuScenesEvalMaps`` does from the devkit's map files. :meth:`from_geometry` takes ready geometry
+    (tests, or maps computed elsewhere).
 
-    :param dataroot: a nuScenes-format dataroot whose ``maps/expansion/<map>.json`` are read.
     :param config: the scene config used to build lane graphs (pose spacing, node size).
-    :param lane_graph: a function giving the lane graph of a map (e.g. ``adapter.lane_graph``); by
-        default graphs are built here from the map files.
+    :param lane_graph: a function giving the lane graph of a map (e.g. ``adapter.lane_graph``), which
+        takes precedence over :meth:`_build_lane_graph`.
     """
 
     def __init__(
-        self,
-        dataroot: str | Path | None = None,
-        config: SceneConfig | None = None,
-        lane_graph: Callable[[str], MapLaneGraph] | None = None,
+        self, config: SceneConfig | None = None, lane_graph: Callable[[str], MapLaneGraph] | None = None
     ) -> None:
-        self.dataroot = Path(dataroot) if dataroot is not None else None
         self.config = config or SceneConfig()
         self._lane_graph_fn = lane_graph
-        self._nusc_maps: dict[str, object] = {}
         self._drivable: dict[str, shapely.Geometry] = {}
         self._rasters: dict[str, DrivableRaster] = {}
         self._graphs: dict[str, MapLaneGraph] = {}
         self._trees: dict[str, cKDTree] = {}
         self._lane_of_pose: dict[str, np.ndarray] = {}
-
-    @classmethod
-    def from_adapter(cls, adapter: object) -> EvalMaps:
-        """Scoring maps for the dataroot a :class:`~predzoo_plugins.datasets.nuscenes.adapter.NuScenesAdapter` reads."""
-        return cls(adapter.dataroot, adapter.scene, adapter.lane_graph)  # type: ignore[attr-defined]
 
     @classmethod
     def from_geometry(
@@ -125,46 +103,42 @@ class EvalMaps:
         maps._graphs.update(lane_graphs or {})
         return maps
 
-    def _nusc_map(self, map_name: str) -> object:
-        if map_name not in self._nusc_maps:
-            if self.dataroot is None:
-                raise DatarootError(f"no geometry for map {map_name!r} and no dataroot to load it from")
-            path = self.dataroot / "maps" / "expansion" / f"{map_name}.json"
-            if not path.is_file():
-                raise DatarootError(f"map expansion file {path} is missing (map {map_name!r})")
-            from nuscenes.map_expansion.map_api import NuScenesMap
+    # -- where the geometry comes from: a dataset plugin's -------------------------------------------
+    def _drivable_polygons(self, map_name: str) -> list[shapely.Geometry]:
+        """Every drivable-area polygon of ``map_name`` (global frame)."""
+        raise DatarootError(f"no geometry for map {map_name!r} and no dataroot to load it from")
 
-            self._nusc_maps[map_name] = NuScenesMap(dataroot=str(self.dataroot), map_name=map_name)
-        return self._nusc_maps[map_name]
+    def _raster_polygons(self, map_name: str) -> list[shapely.Geometry]:
+        """The polygons the off-road raster is drawn from (by default the drivable area's union)."""
+        return [self.drivable_area(map_name)]
 
+    def _canvas(self, map_name: str) -> tuple[float, float] | None:
+        """The map's fixed raster canvas (width, height) in metres; None: just the drivable area's box."""
+        return None
+
+    def _build_lane_graph(self, map_name: str) -> MapLaneGraph:
+        raise DatarootError(f"no lane graph for map {map_name!r} and no dataroot to build it from")
+
+    # -- what scoring reads ------------------------------------------------------------------------------
     def drivable_area(self, map_name: str) -> shapely.Geometry:
         """The prepared union of ``map_name``'s drivable-area polygons (global frame)."""
         if map_name not in self._drivable:
-            self._drivable[map_name] = drivable_area_of(self._nusc_map(map_name))
+            self._drivable[map_name] = drivable_union(self._drivable_polygons(map_name))
         return self._drivable[map_name]
 
     def drivable_raster(self, map_name: str) -> DrivableRaster:
-        """The devkit's drivable-area mask of ``map_name`` (10 px/m over the map's fixed canvas).
-
-        From the map's own polygons when a dataroot is given (the devkit's record order, so even
-        overlapping holes come out as in the devkit); from the given geometry otherwise. A map name the
-        devkit does not know gets an unbounded canvas.
-        """
+        """The devkit's drivable-area mask of ``map_name`` (10 px/m over the map's canvas)."""
         if map_name not in self._rasters:
-            if self.dataroot is not None:
-                polygons = drivable_polygons_of(self._nusc_map(map_name))
-            else:
-                polygons = [self.drivable_area(map_name)]
-            self._rasters[map_name] = DrivableRaster.build(polygons, MAP_DIMS.get(map_name))
+            self._rasters[map_name] = DrivableRaster.build(
+                self._raster_polygons(map_name), self._canvas(map_name)
+            )
         return self._rasters[map_name]
 
     def lane_graph(self, map_name: str) -> MapLaneGraph:
         """The lane graph of ``map_name`` (global lane poses, ``lane_of_node``, ``lane_tokens``)."""
         if map_name not in self._graphs:
-            if self._lane_graph_fn is not None:
-                self._graphs[map_name] = self._lane_graph_fn(map_name)
-            else:
-                self._graphs[map_name] = MapLaneGraph.build(self._nusc_map(map_name), self.config)  # type: ignore[arg-type]
+            build = self._lane_graph_fn or self._build_lane_graph
+            self._graphs[map_name] = build(map_name)
         return self._graphs[map_name]
 
     def pose_tree(self, map_name: str) -> cKDTree:

@@ -29,13 +29,6 @@ import shapely
 from scipy import interpolate
 from shapely import affinity
 
-#: the devkit's fixed map sizes, width (x) and height (y) in metres (``NuScenesMapExplorer.get_map_mask``).
-MAP_DIMS: dict[str, tuple[float, float]] = {
-    "singapore-onenorth": (1585.6, 2025.0),
-    "singapore-hollandvillage": (2808.3, 2922.9),
-    "singapore-queenstown": (3228.6, 3687.1),
-    "boston-seaport": (2979.5, 2118.1),
-}
 PIXELS_PER_METER = 10
 SPLINE_POINTS = 200
 SPLINE_SMOOTHING = 0.1

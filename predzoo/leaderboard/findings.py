@@ -27,7 +27,7 @@ from predzoo.leaderboard.stats import (
     INCONCLUSIVE,
     Difference,
     PerTarget,
-    aligned,
+    align_per_target,
     combine,
     paired_interval,
     verdict,
@@ -75,7 +75,7 @@ def compare(results: Results, targets: Targets, a: Combo, b: Combo, metric: str)
         keep = [i for i, r in enumerate(runs) if metric in r]
         groups.append([per[i] for i in keep])
         means.append([runs[i][metric] for i in keep])
-    ma, mb = aligned(groups, means, metric)
+    ma, mb = align_per_target(groups, means, metric)
     return paired_interval(ma, mb)
 
 

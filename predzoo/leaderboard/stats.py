@@ -145,7 +145,7 @@ def combine(verdicts: Sequence[str]) -> str:
 PerTarget = tuple[np.ndarray, Mapping[str, np.ndarray]] | None
 
 
-def aligned(
+def align_per_target(
     groups: Sequence[Sequence[PerTarget]], means: Sequence[Sequence[float]], metric: str
 ) -> list[np.ndarray]:
     """Each group's (seeds, targets) matrix of ``metric`` over the targets every seed of every group has.

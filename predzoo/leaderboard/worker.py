@@ -32,13 +32,26 @@ from pathlib import Path
 from typing import Any
 
 SPEC, STATUS, METRICS, LOCK, LOG = "spec.json", "status.json", "metrics.json", ".lock", "worker.log"
+
+
 #: what the forkserver imports once for every run it forks: the slow imports of a run, and every
 #: predzoo module a run uses, so that all runs of a sweep run the code as it was when the sweep started
 #: (a checkout edited mid-sweep would otherwise mix old modules, imported here, with new ones read from
 #: disk in each run).
+def _builtin_plugins() -> tuple[str, ...]:
+    """The modules of predzoo's own plugins, as its entry points name them (so a new one needs no edit here)."""
+    from importlib.metadata import entry_points
+
+    from predzoo.registry.plugin_manager import ENTRY_POINT_GROUP
+
+    found = entry_points(group=ENTRY_POINT_GROUP)
+    return tuple(sorted({ep.value for ep in found if ep.dist is not None and ep.dist.name == "predzoo"}))
+
+
 PRELOAD = (
     "torch",
     "torch_geometric",
+    "nuscenes.map_expansion.map_api",  # the devkit's maps score every nuScenes-format run
     "predzoo.leaderboard",
     "predzoo.training.trainer",
     "predzoo.evaluation.scoring",
@@ -46,15 +59,7 @@ PRELOAD = (
     "predzoo.pipeline",
     "predzoo.plots",
     "predzoo.registry",
-    "predzoo_plugins.graph_layers",
-    "predzoo_plugins.decoders.pgp",
-    "predzoo_plugins.decoders.mtp",
-    "predzoo_plugins.decoders.lv_only",
-    "predzoo_plugins.decoders.traversal_only",
-    "predzoo_plugins.decoders.goals_lv",
-    "predzoo_plugins.datasets.av2",
-    "predzoo_plugins.datasets.nuscenes",
-    "predzoo_plugins.datasets.nuscenes.adapter",
+    *_builtin_plugins(),
 )
 #: at most one ``step`` event per this many seconds reaches the parent.
 STEP_EVERY_S = 0.5
@@ -247,7 +252,7 @@ def run_spec(spec_path: Path) -> int:
         )
         t0 = time.perf_counter()
 
-        def ended(state: str, **fields: Any) -> float:
+        def record_end(state: str, **fields: Any) -> float:
             seconds = wall + time.perf_counter() - t0
             now = time.time()
             update_status(run_dir, state=state, wall_s=seconds, spans=[*spans, [started, now]], **fields)
@@ -256,16 +261,16 @@ def run_spec(spec_path: Path) -> int:
         try:
             metrics = work(spec, run_dir)
         except KeyboardInterrupt:
-            ended("interrupted")
+            record_end("interrupted")
             emit({"event": "interrupted"})
             return 130
         except Exception as exc:
             error = f"{type(exc).__name__}: {exc}"
             traceback.print_exc()
-            ended("failed", error=error, finished=time.time())
+            record_end("failed", error=error, finished=time.time())
             emit({"event": "failed", "error": error})
             return 1
-        seconds = ended("done", finished=time.time())
+        seconds = record_end("done", finished=time.time())
         emit({"event": "done", "wall_s": seconds, "minADE_10": metrics.get("minADE_10")})
     return 0
 

@@ -25,11 +25,11 @@ from nuscenes.eval.prediction.metrics import (
 from nuscenes.map_expansion.map_api import NuScenesMap
 from nuscenes.prediction import PredictHelper
 from predzoo_plugins.datasets.nuscenes.adapter import NuScenesAdapter, SkipSample
+from predzoo_plugins.datasets.nuscenes.evaluation import NuScenesEvalMaps
 from predzoo_plugins.datasets.nuscenes.submission import submission_records
 
 from predzoo.cli import main
 from predzoo.data.batch import collate
-from predzoo.evaluation.maps import EvalMaps
 from predzoo.evaluation.metrics import MetricAccumulator
 from predzoo.model.types import Prediction
 from predzoo.synth.fixture import VERSION as FIXTURE_VERSION
@@ -138,7 +138,7 @@ def test_offroad_equals_the_devkit_class(dataset):
             samples.append(adapter.build(t)[0])
     batch = collate(samples)
     prediction = scattered(batch)
-    acc = MetricAccumulator(maps=EvalMaps.from_adapter(adapter), polygon_offroad=True)
+    acc = MetricAccumulator(maps=NuScenesEvalMaps.from_adapter(adapter), polygon_offroad=True)
     acc.update(prediction, batch)
     ours = acc.compute()
     raw = submission_records(prediction, batch)

@@ -12,9 +12,10 @@ import shapely
 import torch
 from nuscenes.eval.prediction.data_classes import Prediction as DevkitPrediction
 from nuscenes.eval.prediction.metrics import MinADEK, MinFDEK, MissRateTopK, RowMean
+from predzoo_plugins.datasets.nuscenes.evaluation import NuScenesEvalMaps
 
 from predzoo.data.batch import collate
-from predzoo.evaluation.maps import EvalMaps, drivable_union, global_to_local
+from predzoo.evaluation.maps import drivable_union, global_to_local
 from predzoo.evaluation.metrics import (
     METRIC_ORDER,
     MetricAccumulator,
@@ -200,7 +201,7 @@ def val_samples(adapter):
 
 @pytest.fixture(scope="module")
 def maps(adapter):
-    return EvalMaps.from_adapter(adapter)
+    return NuScenesEvalMaps.from_adapter(adapter)
 
 
 def test_offroad_on_the_fixture_lane_vs_30_m_aside(val_samples, maps):

@@ -14,7 +14,7 @@ from predzoo.leaderboard.stats import (
     CONTRADICTED,
     HOLDS,
     INCONCLUSIVE,
-    aligned,
+    align_per_target,
     combine,
     paired_interval,
     t_interval,
@@ -107,14 +107,14 @@ def test_verdicts_need_two_seeds_and_combine():
     assert combine([HOLDS, CONTRADICTED]) == CONTRADICTED
 
 
-def test_aligned_pairs_targets_by_token_and_falls_back_to_seed_means():
+def test_align_per_target_pairs_targets_by_token_and_falls_back_to_seed_means():
     t1 = np.array(["a", "b", "c"])
     t2 = np.array(["c", "a", "b"])  # the same targets in another order
     x = {"m": np.array([1.0, 2.0, 3.0])}
     y = {"m": np.array([30.0, 10.0, 20.0])}
-    ma, mb = aligned([[(t1, x)], [(t2, y)]], [[2.0], [20.0]], "m")
+    ma, mb = align_per_target([[(t1, x)], [(t2, y)]], [[2.0], [20.0]], "m")
     assert ma.tolist() == [[1.0, 2.0, 3.0]] and mb.tolist() == [[10.0, 20.0, 30.0]]
-    ma, mb = aligned([[(t1, x), None], [(t2, y)]], [[2.0, 2.5], [20.0]], "m")
+    ma, mb = align_per_target([[(t1, x), None], [(t2, y)]], [[2.0, 2.5], [20.0]], "m")
     assert ma.tolist() == [[2.0], [2.5]] and mb.tolist() == [[20.0]]
 
 

@@ -593,7 +593,7 @@ def test_leaderboard_dry_run_keys_its_runs_by_dataset_and_checks_names_first(
     assert "unknown dataset 'av3' (known: av2, nosub, nuscenes); did you mean 'av2'?" in one_line_error(
         capsys
     )
-    # without --dataroot: SUMO-town in the dataset's format (its writer is tested in test_av2_sumo_town.py)
+    # without --dataroot: SUMO-town in the dataset's format (its writer is tested in test_av2_writer.py)
     from predzoo import pipeline
 
     asked = []

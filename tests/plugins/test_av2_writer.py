@@ -1,4 +1,4 @@
-"""SUMO-town written as Argoverse 2 (``predzoo data synth --format av2``): read back through ``av2``'s own
+"""SUMO-town written as Argoverse 2 (``predzoo data synth --dataset av2``): read back through ``av2``'s own
 loaders and the AV2 adapter, deterministic by seed, reused when complete, cropped maps that AV2 can read.
 """
 

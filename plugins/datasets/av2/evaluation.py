@@ -75,7 +75,7 @@ class AV2EvalMaps(EvalMaps):
     """
 
     def __init__(self, dataroot: str | Path, config: SceneConfig, folders: Sequence[str]) -> None:
-        super().__init__(None, config)
+        super().__init__(config)
         self.av2_root = Path(dataroot)
         self.folders = tuple(folders)
 

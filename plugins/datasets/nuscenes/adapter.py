@@ -28,17 +28,32 @@ from predzoo.data.scene import AgentFrame, SkipSample, assemble_sample, history_
 from predzoo.errors import DatarootError
 from predzoo.scene_config import SceneConfig
 from predzoo.schema import SceneSample
-from predzoo.synth.nuscenes_format import TABLES
 
 if TYPE_CHECKING:  # the devkit is imported where it is used, so listing the plugin stays light
     from nuscenes.nuscenes import NuScenes
     from nuscenes.prediction import PredictHelper
-
-    from predzoo.evaluation.maps import EvalMaps
+    from predzoo_plugins.datasets.nuscenes.evaluation import NuScenesEvalMaps
 
 __all__ = ["SPLITS", "NuScenesAdapter", "SkipSample", "check_dataroot"]
 
 SPLITS = ("mini_train", "mini_val", "train", "train_val", "val")
+#: the 13 tables ``NuScenes(...)`` loads from ``<dataroot>/<version>/`` (the writer in
+#: :mod:`predzoo.synth.nuscenes_format` writes the same list; a test holds them equal)
+TABLES = (
+    "category",
+    "attribute",
+    "visibility",
+    "instance",
+    "sensor",
+    "calibrated_sensor",
+    "ego_pose",
+    "log",
+    "scene",
+    "sample",
+    "sample_data",
+    "sample_annotation",
+    "map",
+)
 #: the table version SUMO-town writes and a full nuScenes download holds
 DEFAULT_VERSION = "v1.0-trainval"
 
@@ -108,11 +123,11 @@ class NuScenesAdapter(DatasetAdapter):
 
         return NUSCENES_SUBMISSION
 
-    def eval_maps(self) -> EvalMaps:
+    def eval_maps(self) -> NuScenesEvalMaps:
         """The drivable area and lane graphs of the dataroot's map files, as the devkit's metrics read them."""
-        from predzoo.evaluation.maps import EvalMaps
+        from predzoo_plugins.datasets.nuscenes.evaluation import NuScenesEvalMaps
 
-        return EvalMaps(self.dataroot, self.scene)
+        return NuScenesEvalMaps(self.dataroot, self.scene)
 
     # -- the devkit's tables, loaded on first use ------------------------------------------------------
     @property

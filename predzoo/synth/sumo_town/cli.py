@@ -1,4 +1,5 @@
-"""A small command line for SUMO-town (the lead wires it into ``predzoo data synth``)."""
+"""``python -m predzoo.synth.sumo_town``: simulate SUMO-town and report its realism figures (``synth`` is
+also ``predzoo data synth``)."""
 
 from __future__ import annotations
 
@@ -13,7 +14,9 @@ from .tools import SumoError
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="predzoo data", description="SUMO-town, the default dataset")
+    parser = argparse.ArgumentParser(
+        prog="python -m predzoo.synth.sumo_town", description="SUMO-town, the default dataset"
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     synth = sub.add_parser("synth", help="generate the SUMO-town dataroot (reused if already complete)")
     synth.add_argument("--out", required=True, help="dataroot folder to create")
