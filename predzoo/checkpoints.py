@@ -41,6 +41,8 @@ LAST, BEST = "last.pt", "best.pt"
 
 #: the command that rewrites a checkpoint of Python objects as plain data (``predzoo checkpoint convert``)
 CONVERT_COMMAND = "predzoo checkpoint convert {path} --out NEW.pt --trust-pickle"
+#: what checkpoints of an older predzoo pickled (its configs, numpy scalars): only these get the convert hint
+OLD_PICKLED = ("predzoo.", "numpy.", "collections.OrderedDict", "torch.")
 #: values ``torch.load(weights_only=True)`` reads back as they were written
 _PLAIN_TYPES = (bool, int, float, complex, str, bytes, type(None))
 
@@ -93,6 +95,7 @@ def save_atomic(obj: Any, path: Path) -> None:
     half a checkpoint, and a failed write (a full disk) leaves no temporary behind and says where."""
     plain = plain_data(obj)
     tmp = path.with_name(f".{path.name}.tmp")
+    tmp.unlink(missing_ok=True)  # a leftover or a planted link: torch.save would write through a link
     try:
         torch.save(plain, tmp)
         os.replace(tmp, path)
@@ -117,10 +120,15 @@ def read_plain(path: Path) -> Any:
             raise CheckpointError(
                 f"checkpoint {path} cannot be read (not a torch file of tensors and plain data: {_reason(exc)})"
             ) from exc
+        name = found.group(1)
+        hint = (
+            f"; if you trust where it came from: {CONVERT_COMMAND.format(path=path)}"
+            if name.startswith(OLD_PICKLED)
+            else "; an older predzoo never pickled that: do not convert it"
+        )
         raise CheckpointError(
-            f"checkpoint {path} holds the Python object {found.group(1)}, not only tensors and plain data,"
-            " so it is not loaded (that would run code it names); if you trust where it came from:"
-            f" {CONVERT_COMMAND.format(path=path)}"
+            f"checkpoint {path} holds the Python object {name}, not only tensors and plain data,"
+            f" so it is not loaded (that would run code it names){hint}"
         ) from exc
     except Exception as exc:  # torch raises several types for a damaged file
         raise CheckpointError(
@@ -153,8 +161,11 @@ def load_checkpoint(path: str | Path, run: RunConfig | None = None) -> dict[str,
         raise CheckpointError(f"{path} is not a predzoo checkpoint")
     check_node_yaw(ckpt, path)
     if run is not None and ckpt["run"] != run.to_dict():
-        theirs = RunConfig.from_dict(ckpt["run"])
-        diff = run_differences(run, ckpt["run"])
+        try:
+            theirs = RunConfig.from_dict(ckpt["run"])
+            diff = run_differences(run, ckpt["run"])
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise CheckpointError(f"checkpoint {path} holds a damaged run config ({exc})") from exc
         if diff:
             raise CheckpointError(
                 f"checkpoint {path} belongs to another run ({theirs.encoder}+{theirs.decoder}); differing: {', '.join(diff)}"
@@ -284,9 +295,22 @@ def load_model(
         for inference-time options such as ``lane_filter_dist``). The returned checkpoint is unchanged.
     """
     ckpt = load_checkpoint(Path(run_dir) / which)
-    run = RunConfig.from_dict(ckpt["run"])
+    try:
+        run = RunConfig.from_dict(ckpt["run"])
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise CheckpointError(
+            f"checkpoint {Path(run_dir) / which} holds a damaged run config ({exc})"
+        ) from exc
     if decoder_options:
         run = dataclasses.replace(run, decoder_options={**run.decoder_options, **decoder_options})
-    model = build_model(run)
+    try:
+        model = build_model(run)
+    except PredzooError:
+        raise
+    except (KeyError, TypeError, ValueError, AttributeError, RuntimeError) as exc:
+        raise CheckpointError(
+            f"checkpoint {Path(run_dir) / which} holds a run config this predzoo cannot build"
+            f" ({type(exc).__name__}: {_reason(exc)})"
+        ) from exc
     load_weights(model, ckpt["model"], Path(run_dir) / which)
     return model, ckpt

@@ -77,12 +77,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         err_console.print(f"[bold red]error:[/] {escape(_message(exc))}", soft_wrap=True, highlight=False)
         return 1
     except KeyboardInterrupt:
+        resume = f", resume with: {escape(resume_command(args))}" if _resumable(args) else ""
         err_console.print(
-            f"[yellow]interrupted[/]; finished work is kept, resume with: {escape(resume_command(args))}",
+            f"[yellow]interrupted[/]; finished work is kept{resume}",
             soft_wrap=True,
             highlight=False,
         )
         return 130
+
+
+def _resumable(args: argparse.Namespace) -> bool:
+    """Whether rerunning the command continues work (training, preparing, a sweep), not just repeats it."""
+    return args.command in ("run", "train", "leaderboard", "data")
 
 
 def resume_command(args: argparse.Namespace) -> str:

@@ -10,6 +10,7 @@ import json
 import multiprocessing as mp
 import os
 import shutil
+import signal
 import textwrap
 import threading
 import warnings
@@ -490,3 +491,55 @@ def test_a_registry_error_does_not_carry_an_unrelated_key(site, tmp_path):
     message = one_line(info)
     assert message.startswith("registry.toml: decoder.x.plugin: unknown decoder 'mtpp'")
     assert "encoder.suc" not in message
+
+
+# ------------------------------------------------------------------------ what an independent review found
+
+
+@pytest.mark.parametrize("name", [MARKER, MANIFEST, ".manifest.json.tmp", "shard-00000.bin"])
+def test_prepare_never_writes_through_a_link_planted_at_a_name_of_its_own(name, tmp_path, adapter):
+    out = tmp_path / "cache"
+    prepare(adapter, "mini_val", out, shard_size=32)
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious")
+    (out / name).unlink(missing_ok=True)
+    (out / name).symlink_to(victim)
+    with pytest.raises(CacheError, match="link"):
+        prepare(adapter, "mini_val", out, shard_size=32)
+    assert victim.read_text() == "precious"
+
+
+def test_three_empty_fields_are_not_a_predzoo_manifest(tmp_path, adapter):
+    out = tmp_path / "theirs"
+    out.mkdir()
+    (out / MANIFEST).write_text(json.dumps({"key": {}, "shards": {}, "config": {}}))
+    (out / "shard-00007.bin").write_bytes(b"their data")
+    with pytest.raises(CacheError, match="not a predzoo cache"):
+        prepare(adapter, "mini_val", out, shard_size=32)
+    assert (out / "shard-00007.bin").read_bytes() == b"their data"
+
+
+def test_a_shard_whose_header_is_not_a_shards_is_one_line(tmp_path, adapter):
+    from predzoo.data.shards import MAGIC, ShardReader
+
+    out = tmp_path / "cache"
+    prepare(adapter, "mini_val", out, shard_size=2048)
+    (shard,) = out.glob("shard-*.bin")
+    header = json.dumps({"num_samples": 10**6, "strings": {}, "arrays": {}}).encode()
+    shard.write_bytes(MAGIC + len(header).to_bytes(8, "little") + header)
+    with pytest.raises(CacheError, match="damaged header"):
+        ShardReader(shard)
+
+
+def _report_interrupt_handler(tokens: list[str]) -> list[tuple[None, str, dict]]:
+    """A stand-in for building a chunk, run in a prepare worker: what that worker does on Ctrl-C."""
+    return [(None, str(signal.getsignal(signal.SIGINT)), {}) for _ in tokens]
+
+
+def test_prepare_workers_leave_ctrl_c_to_the_parent(monkeypatch):
+    """A worker that took Ctrl-C too could die holding the pool's lock and leave the parent waiting."""
+    import predzoo.data.cache as cache
+
+    monkeypatch.setattr(cache, "_build_chunk", _report_interrupt_handler)
+    ((_, results),) = list(cache._run_shards([["a", "b"]], workers=2))
+    assert {reason for _, reason, _ in results} == {str(signal.SIG_IGN)}

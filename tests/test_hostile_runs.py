@@ -126,8 +126,8 @@ def test_evaluate_refuses_a_checkpoint_that_is_not_plain_data_and_runs_none_of_i
     line = error_line(capsys.readouterr().err)
     assert str(run / BEST) in line
     assert not marker.exists(), "loading the checkpoint ran its code"
-    if kind == "torch_pickle_payload":
-        assert "posix.system" in line and "predzoo checkpoint convert" in line
+    if kind == "torch_pickle_payload":  # an older predzoo never pickled that: no convert hint for it
+        assert "posix.system" in line and "do not convert it" in line
 
 
 @pytest.mark.parametrize("kind", ["torch_pickle_payload", "truncated"])
@@ -381,3 +381,85 @@ def test_ctrl_c_names_the_command_that_resumes(resume, caches, tmp_path, monkeyp
     err = capsys.readouterr().err
     expected = shlex.join(["predzoo", *argv, *([] if resume else ["--resume"])])
     assert f"resume with: {expected}" in " ".join(err.split())
+
+
+# ------------------------------------------------------------------------ what an independent review found
+
+
+def test_the_convert_hint_is_offered_only_for_what_an_older_predzoo_pickled(
+    trained, caches, tmp_path, capsys
+):
+    run = copy_run(trained, tmp_path / "run")
+    write_hostile("torch_pickle_payload", run / BEST, tmp_path / "PAYLOAD_RAN", trained / BEST)
+    assert main(["evaluate", "--run", str(run), "--cache", str(caches[1])]) == 1
+    line = error_line(capsys.readouterr().err)
+    assert "posix.system" in line and "do not convert it" in line and "--trust-pickle" not in line
+    torch.save(
+        {"model": {}, "run": RunConfig(encoder="gat2", decoder="pgp")}, run / BEST
+    )  # what old ones held
+    assert main(["evaluate", "--run", str(run), "--cache", str(caches[1])]) == 1
+    assert "--trust-pickle" in error_line(capsys.readouterr().err)
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("epoch", None), ("history", None), ("optimizer", {"state": 1}), ("epoch", "x"), ("best_metric", "x")],
+)
+def test_resume_from_a_plain_checkpoint_with_a_damaged_training_state_is_one_line(
+    field, value, trained, caches, tmp_path, capsys
+):
+    run = copy_run(trained, tmp_path / "run")
+    ckpt = torch.load(run / LAST, weights_only=True)
+    if value is None:
+        del ckpt[field]
+    else:
+        ckpt[field] = value
+    torch.save(ckpt, run / LAST)
+    assert main(train_argv(caches, run, "--resume")) == 1
+    assert "cannot be resumed from" in error_line(capsys.readouterr().err)
+
+
+@pytest.mark.parametrize(
+    "run_config", [{"decoder_options": "x"}, {"future_steps": -5}, {"encoder": ["gat2"]}]
+)
+def test_a_plain_checkpoint_with_a_damaged_run_config_is_one_line(
+    run_config, trained, caches, tmp_path, capsys
+):
+    run = copy_run(trained, tmp_path / "run")
+    ckpt = torch.load(run / BEST, weights_only=True)
+    ckpt["run"] = {**ckpt["run"], **run_config}
+    torch.save(ckpt, run / BEST)
+    assert main(["evaluate", "--run", str(run), "--cache", str(caches[1])]) == 1
+    assert str(run / BEST) in error_line(capsys.readouterr().err)
+
+
+def test_training_never_writes_through_a_link_planted_at_a_name_of_its_own(trained, caches, tmp_path, capsys):
+    run = copy_run(trained, tmp_path / "run")
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious")
+    (run / ".last.pt.tmp").symlink_to(victim)
+    assert main(train_argv(caches, run, "--resume")) == 1
+    assert "symbolic link" in error_line(capsys.readouterr().err)
+    assert victim.read_text() == "precious"
+
+
+def test_a_submission_of_non_finite_predictions_is_refused_and_nothing_is_written(
+    trained, caches, nan_predictions, tmp_path, capsys
+):
+    out = tmp_path / "sub.json"
+    assert main(["submit", "--run", str(trained), "--cache", str(caches[1]), "--out", str(out)]) == 1
+    assert "not finite" in error_line(capsys.readouterr().err)
+    assert not out.exists() and not list(tmp_path.glob(".sub.json.*"))
+
+
+def test_ctrl_c_of_a_command_that_does_not_resume_says_no_resume(trained, caches, monkeypatch, capsys):
+    import predzoo.checkpoints as checkpoints
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(checkpoints, "load_model", interrupted)
+    argv = ["evaluate", "--run", str(trained), "--cache", str(caches[1])]
+    assert main(argv) == 130
+    err = capsys.readouterr().err
+    assert "interrupted" in err and "resume with" not in err

@@ -213,7 +213,7 @@ def train_command(args: argparse.Namespace) -> int:
 
 def run_command(args: argparse.Namespace) -> int:
     from predzoo import pipeline
-    from predzoo.evaluation.metrics import format_table
+    from predzoo.evaluation.metrics import format_table, json_metrics
     from predzoo.training.trainer import check_run_folder, train
 
     check_training_args(args)
@@ -281,7 +281,10 @@ def run_command(args: argparse.Namespace) -> int:
     summary_dir = run_dirs[0] if len(run_dirs) == 1 else args.out
     (summary_dir / "metrics.md").write_text(table + "\n")
     if len(results) > 1:
-        (args.out / f"{args.encoder}-{args.decoder}-seeds.json").write_text(json.dumps(results, indent=1))
+        seeds = [json_metrics(r) for r in results]
+        (args.out / f"{args.encoder}-{args.decoder}-seeds.json").write_text(
+            json.dumps(seeds, indent=1, allow_nan=False)
+        )
     console.print(f"outputs: {', '.join(str(d) for d in run_dirs)}")
     return 0
 

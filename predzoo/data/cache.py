@@ -19,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import multiprocessing as mp
 import os
+import signal
 import socket
 import time
 from collections import Counter
@@ -298,6 +299,12 @@ def _finish_shard(path: Path, results: list[tuple[SceneSample | None, str, dict]
     }
 
 
+def _ignore_interrupts() -> None:
+    """In a worker: leave Ctrl-C to the parent, which stops the pool; a worker that took it too could
+    die holding the pool's lock and leave the parent waiting forever."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _run_shards(shards: list[list[str]], workers: int) -> Iterator[tuple[int, list]]:
     """Yield (shard position, results) in order, building chunks in ``workers`` forked processes."""
     chunks = [
@@ -313,7 +320,7 @@ def _run_shards(shards: list[list[str]], workers: int) -> Iterator[tuple[int, li
                 yield i, _build_chunk(toks)
             return
         ctx = mp.get_context("fork")
-        with ctx.Pool(workers) as pool:
+        with ctx.Pool(workers, initializer=_ignore_interrupts) as pool:
             for i, res in zip(
                 (c[0] for c in chunks), pool.imap(_build_chunk, [c[1] for c in chunks]), strict=True
             ):

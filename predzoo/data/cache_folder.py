@@ -16,20 +16,27 @@ from pathlib import Path
 
 from predzoo.data.manifest import MANIFEST, read_manifest
 from predzoo.errors import CacheError
+from predzoo.files import refuse_links
 
 #: marks a folder as a cache that ``prepare`` made (so it may replace the shards and manifest there);
 #: a running prepare holds it locked
 MARKER = ".predzoo-cache"
+#: the names ``prepare`` writes in a cache folder (shell patterns)
+CACHE_FILES = (MARKER, MANIFEST, f".{MANIFEST}.tmp*", "shard-*.bin", ".shard-*.bin.tmp*")
+#: what the key of every manifest predzoo ever wrote holds
+OWN_KEY_FIELDS = ("config_digest", "dataroot", "version", "split", "tokens_digest", "shard_size")
 #: how often a prepare tries to lock a marker that other prepares keep removing (they made it, then failed)
 LOCK_ATTEMPTS = 20
 
 
 def _made_by_predzoo(out: Path) -> bool:
-    """The folder holds the marker, or (a cache of a predzoo that wrote none) a predzoo manifest."""
+    """The folder holds the marker, or (a cache of a predzoo that wrote none) a predzoo manifest: one
+    whose key names what predzoo's keys name, not merely an object with the right three fields."""
     if (out / MARKER).is_file():
         return True
     try:
-        return read_manifest(out) is not None
+        manifest = read_manifest(out)
+        return manifest is not None and all(k in manifest["key"] for k in OWN_KEY_FIELDS)
     except CacheError:
         return False
 
@@ -39,6 +46,7 @@ def check_cache_folder(out: Path) -> None:
     replaces shards and the manifest, which it must never do in a folder of someone else's."""
     if out.exists() and not out.is_dir():
         raise CacheError(f"cache folder {out} exists and is not a folder; refusing to touch it")
+    refuse_links(out, CACHE_FILES, CacheError)
     if out.is_dir() and any(out.iterdir()) and not _made_by_predzoo(out):
         raise CacheError(
             f"{out} is not empty and is not a predzoo cache (no {MARKER} or predzoo {MANIFEST}); "
@@ -104,9 +112,14 @@ def claim_folder(out: Path, on_wait: Callable[[str], None] | None) -> Iterator[_
 
 def _open_marker(marker: Path) -> tuple[int, bool]:
     try:
-        return os.open(marker, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644), True
+        return os.open(marker, os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644), True
     except FileExistsError:
-        return os.open(marker, os.O_RDWR), False
+        try:
+            return os.open(marker, os.O_RDWR | os.O_NOFOLLOW), False
+        except OSError as exc:  # ELOOP: a link planted at the marker's name
+            raise CacheError(
+                f"{marker} is not a plain file ({exc.strerror}); refusing to write through it"
+            ) from exc
 
 
 def _lock(fd: int, out: Path, on_wait: Callable[[str], None] | None) -> None:

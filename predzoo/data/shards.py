@@ -61,6 +61,8 @@ def atomic_write(path: Path, tmp: Path, what: str = "file") -> Iterator[None]:
     """Rename ``tmp``, written inside the block, to ``path``; on any failure delete ``tmp`` instead (a
     full disk keeps no half file that would fill it again on the rerun), and report a failed write as
     one line naming ``path`` and the free space."""
+    if tmp.is_symlink():  # a temporary name is predzoo's own: a link there is planted, never written through
+        tmp.unlink()
     try:
         yield
         os.replace(tmp, path)
@@ -122,6 +124,19 @@ class ShardReader:
             raise CacheError(
                 f"{path} is corrupt ({exc}); re-run `predzoo data prepare` to rebuild it"
             ) from exc
+        try:
+            self._map(path, header, head_len)
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
+            raise CacheError(
+                f"{path} has a damaged header ({type(exc).__name__}: {exc}); re-run `predzoo data prepare`"
+            ) from exc
+
+    def _map(self, path: Path, header: dict, head_len: int) -> None:
+        """Check the header's layout against the file and map its arrays."""
+        if set(header["strings"]) != set(STRING_FIELDS) or set(header["arrays"]) != {
+            n for f in ARRAY_FIELDS for n in (f, f"{f}.offsets")
+        }:
+            raise ValueError("its fields are not a shard's")
         start = -(-(len(MAGIC) + 8 + head_len) // ALIGN) * ALIGN
         size = path.stat().st_size
         need = start + max(
@@ -139,6 +154,11 @@ class ShardReader:
             count = int(np.prod(a["shape"]))
             flat = mm[start + a["offset"] : start + a["offset"] + count * dtype.itemsize].view(dtype)
             self.arrays[name] = flat.reshape(a["shape"])
+        counts = {len(v) for v in self.strings.values()} | {
+            len(self.arrays[f"{f}.offsets"]) - 1 for f in ARRAY_FIELDS
+        }
+        if counts != {self.num_samples}:
+            raise ValueError(f"it claims {self.num_samples} samples, its fields hold {sorted(counts)}")
 
     def __len__(self) -> int:
         return self.num_samples

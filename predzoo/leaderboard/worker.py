@@ -39,13 +39,22 @@ SPEC, STATUS, METRICS, LOCK, LOG = "spec.json", "status.json", "metrics.json", "
 #: (a checkout edited mid-sweep would otherwise mix old modules, imported here, with new ones read from
 #: disk in each run).
 def _builtin_plugins() -> tuple[str, ...]:
-    """The modules of predzoo's own plugins, as its entry points name them (so a new one needs no edit here)."""
+    """The modules of predzoo's own plugins: each package its entry points name and every module in it
+    (a run may import one lazily, a dataset's scoring maps say), so a new one needs no edit here."""
+    import importlib.util
+    import pkgutil
     from importlib.metadata import entry_points
 
     from predzoo.registry.plugin_manager import ENTRY_POINT_GROUP
 
     found = entry_points(group=ENTRY_POINT_GROUP)
-    return tuple(sorted({ep.value for ep in found if ep.dist is not None and ep.dist.name == "predzoo"}))
+    roots = sorted({ep.value for ep in found if ep.dist is not None and ep.dist.name == "predzoo"})
+    names = set(roots)
+    for root in roots:
+        spec = importlib.util.find_spec(root)
+        if spec is not None and spec.submodule_search_locations:
+            names.update(m.name for m in pkgutil.walk_packages(spec.submodule_search_locations, f"{root}."))
+    return tuple(sorted(names))
 
 
 PRELOAD = (

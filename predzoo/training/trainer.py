@@ -38,7 +38,8 @@ from predzoo.checkpoints import (
 )
 from predzoo.data.batch import NODE_YAW, Batch
 from predzoo.data.dataset import CacheDataset, make_loader
-from predzoo.errors import PredzooError, TrainingError
+from predzoo.errors import CheckpointError, PredzooError, TrainingError
+from predzoo.files import refuse_links
 from predzoo.model.predictor import Predictor
 from predzoo.plots import plot_learning_curves
 from predzoo.run_config import RunConfig
@@ -55,6 +56,8 @@ CURVES = "curves.png"
 HISTORY = "log.jsonl"
 #: the run config and model description, written before the first epoch: what marks a folder as a run
 RUN_JSON = "run.json"
+#: the names training writes in a run folder (shell patterns): never through a link
+RUN_FILES = (RUN_JSON, HISTORY, CURVES, "best.pt", "last.pt", ".*.tmp", "metrics.json", "metrics.md", "plots")
 
 
 class _LossStep(nn.Module):
@@ -111,6 +114,7 @@ def check_run_folder(out: Path, run: RunConfig) -> None:
         return
     if not out.is_dir():
         raise PredzooError(f"--out {out} is a file, not a run folder")
+    refuse_links(out, RUN_FILES)
     if not any(out.iterdir()):
         return
     try:
@@ -174,6 +178,7 @@ def train(
         emit({"event": "resumed", "epoch": progress.start_epoch})
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
+        refuse_links(out, RUN_FILES)  # every way into training (run, train, the leaderboard) passes here
         (out / RUN_JSON).write_text(json.dumps({"run": run.to_dict(), "model": model.describe()}, indent=1))
 
     step_module: nn.Module = _LossStep(model)
@@ -277,14 +282,25 @@ def _restore(
     optimizer: torch.optim.Optimizer,
     scheduler: torch.optim.lr_scheduler.LRScheduler | None,
 ) -> _Progress:
-    """Load a checkpoint's weights, optimiser and scheduler state, and return its progress."""
+    """Load a checkpoint's weights, optimiser and scheduler state, and return its progress; a checkpoint
+    that lacks one of them, or holds one of the wrong kind, is one line naming it."""
     load_weights(model, ckpt["model"], where)
-    optimizer.load_state_dict(ckpt["optimizer"])
-    for group in optimizer.param_groups:  # a checkpoint's groups carry its (maybe older) setting
-        group.update(_OPTIMIZER_IMPLEMENTATION)
-    if scheduler is not None and ckpt.get("scheduler"):
-        scheduler.load_state_dict(ckpt["scheduler"])
-    return _Progress(ckpt["epoch"] + 1, ckpt["best_metric"], ckpt["best_epoch"], ckpt["history"])
+    try:
+        optimizer.load_state_dict(ckpt["optimizer"])
+        for group in optimizer.param_groups:  # a checkpoint's groups carry its (maybe older) setting
+            group.update(_OPTIMIZER_IMPLEMENTATION)
+        if scheduler is not None and ckpt.get("scheduler"):
+            scheduler.load_state_dict(ckpt["scheduler"])
+        progress = _Progress(
+            int(ckpt["epoch"]) + 1, float(ckpt["best_metric"]), int(ckpt["best_epoch"]), ckpt["history"]
+        )
+        if not isinstance(progress.history, list):
+            raise TypeError(f"history is a {type(progress.history).__name__}, not a list")
+    except (KeyError, TypeError, ValueError, AttributeError, RuntimeError) as exc:
+        raise CheckpointError(
+            f"checkpoint {where} cannot be resumed from: its training state is damaged ({type(exc).__name__}: {exc})"
+        ) from exc
+    return progress
 
 
 @dataclass

@@ -31,6 +31,7 @@ from nuscenes.eval.prediction.data_classes import MAX_NUMBER_OF_MODES
 from nuscenes.eval.prediction.data_classes import Prediction as DevkitPrediction
 
 from predzoo.data.adapter import SubmissionFormat
+from predzoo.errors import SubmissionError
 from predzoo.evaluation.maps import global_to_local, local_to_global
 from predzoo.evaluation.metrics import as_numpy, devkit_probabilities, top_modes
 from predzoo.scene_config import SceneConfig
@@ -77,8 +78,13 @@ def write_submission(path: str | Path, records: Iterable[dict[str, Any]]) -> Pat
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "w") as f:
-            json.dump(records, f)
+            json.dump(records, f, allow_nan=False)
         os.replace(tmp, path)
+    except ValueError as exc:  # allow_nan=False: the model predicted a non-finite coordinate
+        Path(tmp).unlink(missing_ok=True)
+        raise SubmissionError(
+            f"{path}: a prediction is not finite (NaN or infinity), which no challenge file may hold; nothing written"
+        ) from exc
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
