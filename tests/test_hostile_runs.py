@@ -463,3 +463,16 @@ def test_ctrl_c_of_a_command_that_does_not_resume_says_no_resume(trained, caches
     assert main(argv) == 130
     err = capsys.readouterr().err
     assert "interrupted" in err and "resume with" not in err
+
+
+def test_run_of_several_seeds_refuses_to_overwrite_a_foreign_summary(fixture_root, home, tmp_path, capsys):
+    out = tmp_path / "runs"
+    out.mkdir()
+    (out / "metrics.md").write_text("my own table")
+    argv = [
+        "run", "--dataroot", str(fixture_root), "--version", VERSION, "--splits", "mini_train,mini_val,mini_val",
+        "--budget", "tiny", "--workers", "1", "--seeds", "2", "--out", str(out),
+    ]  # fmt: skip
+    assert main(argv) == 1
+    assert "metrics.md" in error_line(capsys.readouterr().err)
+    assert not home.exists() and (out / "metrics.md").read_text() == "my own table"

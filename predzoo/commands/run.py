@@ -224,6 +224,12 @@ def run_command(args: argparse.Namespace) -> int:
     for k in range(args.seeds):  # every seed's folder, before any simulation or cache
         run = run_config_from_args(args, seed=args.seed + k)
         check_run_folder(run_folder(args.out, run), run)
+    seeds_json = args.out / f"{args.encoder}-{args.decoder}-seeds.json"
+    if args.seeds > 1 and (args.out / "metrics.md").exists() and not seeds_json.exists():
+        raise PredzooError(
+            f"--out {args.out} holds a metrics.md that no predzoo run of several seeds wrote ({seeds_json.name}"
+            " is missing): the summary would overwrite it; pick another folder"
+        )
     with progress_bar() as bar:
         if args.dataroot is None:
             task = bar.add_task("SUMO-town", total=100)
@@ -282,9 +288,7 @@ def run_command(args: argparse.Namespace) -> int:
     (summary_dir / "metrics.md").write_text(table + "\n")
     if len(results) > 1:
         seeds = [json_metrics(r) for r in results]
-        (args.out / f"{args.encoder}-{args.decoder}-seeds.json").write_text(
-            json.dumps(seeds, indent=1, allow_nan=False)
-        )
+        seeds_json.write_text(json.dumps(seeds, indent=1, allow_nan=False))
     console.print(f"outputs: {', '.join(str(d) for d in run_dirs)}")
     return 0
 
