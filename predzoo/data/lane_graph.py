@@ -1,8 +1,7 @@
 """The per-map lane graph: every lane cut into nodes once, so that a sample only crops and transforms.
 
-Built once per map from the devkit's ``NuScenesMap`` (arcline discretisation, connectivity, stop lines,
-crosswalks), or from any dataset's centerlines through :meth:`MapLaneGraph.from_centerlines` (Argoverse
-2). Each lane and lane connector is resampled at uniform spacing ≤ ``pose_spacing`` along its arc length
+Built once per map from any dataset's centerlines through :meth:`MapLaneGraph.from_centerlines` (the
+dataset plugins give them: nuScenes' from the devkit's arclines, Argoverse 2's from its lane segments). Each lane and lane connector is resampled at uniform spacing ≤ ``pose_spacing`` along its arc length
 and split into the fewest equal nodes of at most ``node_max_poses`` poses. Successor edges
 follow the lane and its ``connectivity``; proximal edges join nodes with a pair of poses closer than
 ``proximal_dist`` whose directions of motion differ by less than ``proximal_yaw`` (``proximal_yaw_of``)
@@ -15,16 +14,12 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 import shapely
 
 from predzoo.geometry import polygon_union, wrap_angle
 from predzoo.scene_config import SceneConfig
-
-if TYPE_CHECKING:  # the devkit is imported where a nuScenes map is read, so listing plugins stays light
-    from nuscenes.map_expansion.map_api import NuScenesMap
 
 
 def centerline_poses(xy: np.ndarray) -> np.ndarray:
@@ -74,24 +69,6 @@ class MapLaneGraph:
     @property
     def num_nodes(self) -> int:
         return int(self.offsets.shape[0] - 1)
-
-    @classmethod
-    def build(cls, nusc_map: NuScenesMap, config: SceneConfig) -> MapLaneGraph:
-        """Discretise, split, connect and flag every lane and lane connector of ``nusc_map``."""
-        from nuscenes.map_expansion.arcline_path_utils import discretize_lane
-
-        records = list(nusc_map.lane) + list(nusc_map.lane_connector)
-        lanes = {
-            r["token"]: np.asarray(discretize_lane(nusc_map.arcline_path_3[r["token"]], config.pose_spacing))
-            for r in records
-            if nusc_map.arcline_path_3.get(r["token"])
-        }
-        successors = {t: nusc_map.connectivity.get(t, {}).get("outgoing", []) for t in lanes}
-        flags = [
-            [nusc_map.extract_polygon(r["polygon_token"]) for r in getattr(nusc_map, layer)]
-            for layer in ("stop_line", "ped_crossing")
-        ]
-        return cls.from_centerlines(nusc_map.map_name, lanes, successors, flags[0], flags[1], config)
 
     @classmethod
     def from_centerlines(

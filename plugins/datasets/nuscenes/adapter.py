@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
+from predzoo_plugins.datasets.nuscenes.lane_graph import lane_graph_of
 
 from predzoo.data.adapter import DatasetAdapter, SubmissionFormat
 from predzoo.data.annotations import AnnotationIndex
@@ -184,7 +185,7 @@ class NuScenesAdapter(DatasetAdapter):
             from nuscenes.map_expansion.map_api import NuScenesMap
 
             nusc_map = NuScenesMap(dataroot=str(self.dataroot), map_name=map_name)
-            self._graphs[map_name] = MapLaneGraph.build(nusc_map, self.scene)
+            self._graphs[map_name] = lane_graph_of(nusc_map, self.scene)
         return self._graphs[map_name]
 
     def maps_of(self, tokens: list[str]) -> list[str]:

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 import shapely
+from predzoo_plugins.datasets.nuscenes.lane_graph import lane_graph_of
 
 from predzoo.data.lane_graph import MapLaneGraph
 from predzoo.errors import DatarootError
@@ -72,4 +73,4 @@ class NuScenesEvalMaps(EvalMaps):
         return MAP_DIMS.get(map_name)
 
     def _build_lane_graph(self, map_name: str) -> MapLaneGraph:
-        return MapLaneGraph.build(self._nusc_map(map_name), self.config)
+        return lane_graph_of(self._nusc_map(map_name), self.config)
