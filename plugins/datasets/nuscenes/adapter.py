@@ -20,10 +20,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
+from predzoo_plugins.datasets.nuscenes.annotations import AnnotationIndex
 from predzoo_plugins.datasets.nuscenes.lane_graph import lane_graph_of
 
 from predzoo.data.adapter import DatasetAdapter, SubmissionFormat
-from predzoo.data.annotations import AnnotationIndex
 from predzoo.data.lane_graph import MapLaneGraph
 from predzoo.data.scene import AgentFrame, SkipSample, assemble_sample, history_features, inside_extent
 from predzoo.errors import DatarootError
