@@ -192,12 +192,17 @@ def test_dataset_readers_import_no_data_maker() -> None:
     assert found == []
 
 
-def test_the_readers_table_list_is_the_writers() -> None:
+def test_the_readers_facts_of_the_format_are_the_writers() -> None:
+    """The reader and the writer of the nuScenes format keep their own copies (a reader imports no
+    maker), so they must agree: the tables the devkit loads, the maps' fixed canvases."""
     from predzoo_plugins.datasets.nuscenes.adapter import TABLES as read
+    from predzoo_plugins.datasets.nuscenes.evaluation import MAP_DIMS
 
+    from predzoo.synth.nuscenes_format import MAP_SIZES
     from predzoo.synth.nuscenes_format import TABLES as written
 
     assert read == written
+    assert MAP_DIMS == MAP_SIZES
 
 
 def dataset_branches(tree: ast.AST, names: set[str]) -> list[int]:
