@@ -117,6 +117,8 @@ FLOORS: tuple[tuple[str, ...], ...] = (
     (
         "predzoo",
         "predzoo.errors",
+        "predzoo.lazy",
+        "predzoo.files",
         "predzoo.geometry",
         "predzoo.schema",
         "predzoo.scene_config",

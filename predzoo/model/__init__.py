@@ -6,8 +6,7 @@ The names are resolved on first use, so that importing a light module of the pac
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from predzoo.lazy import lazy_exports
 
 #: public name → module that defines it
 _EXPORTS = {
@@ -25,14 +24,4 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'predzoo.model' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return __all__
+__getattr__, __dir__ = lazy_exports("predzoo.model", _EXPORTS, globals())
