@@ -28,11 +28,13 @@ def evaluate_loader(
     seed: int = 0,
     device: torch.device | str = "cpu",
     maps: object | None = None,
+    frequency_hz: float = 2.0,
 ) -> dict[str, float]:
-    """Mean metrics over ``loader``; map-based metrics (offroad, lanes) need ``maps``."""
+    """Mean metrics over ``loader``; map-based metrics (offroad, lanes) need ``maps``; speeds and
+    accelerations are per second at the cache's ``frequency_hz`` (nuScenes' 2 Hz, AV2's 10 Hz)."""
     from predzoo.evaluation.metrics import MetricAccumulator
 
-    acc = MetricAccumulator(maps=maps) if maps is not None else MetricAccumulator()
+    acc = MetricAccumulator(maps=maps, frequency_hz=frequency_hz)
     for batch, pred in predictions(model, loader, seed, device):
         acc.update(pred, batch)
     return acc.compute()

@@ -97,12 +97,17 @@ def init_distributed() -> bool:
 
 @torch.no_grad()
 def validate(
-    model: Predictor, loader: torch.utils.data.DataLoader, seed: int, device: torch.device
+    model: Predictor,
+    loader: torch.utils.data.DataLoader,
+    seed: int,
+    device: torch.device,
+    frequency_hz: float = 2.0,
 ) -> dict[str, float]:
-    """Mean validation metrics with a fixed generator (the same draw every epoch)."""
+    """Mean validation metrics with a fixed generator (the same draw every epoch), kinematics at the
+    caches' own frequency."""
     from predzoo.evaluation.evaluate import evaluate_loader
 
-    return evaluate_loader(model, loader, seed=seed, device=device)
+    return evaluate_loader(model, loader, seed=seed, device=device, frequency_hz=frequency_hz)
 
 
 def check_run_folder(out: Path, run: RunConfig) -> None:
@@ -376,7 +381,7 @@ def _close_epoch(
     record, timing, lr = trained
     model = steps.model
     val_t0 = time.perf_counter()
-    metrics = validate(model, data.val_loader, run.seed, steps.device)
+    metrics = validate(model, data.val_loader, run.seed, steps.device, data.train_set.config.frequency_hz)
     timing["val_seconds"] = time.perf_counter() - val_t0
     bad = next((name for name, value in metrics.items() if not math.isfinite(value)), None)
     if bad is not None:

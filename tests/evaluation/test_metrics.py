@@ -372,3 +372,20 @@ def test_markdown_table_with_seeds_and_a_failed_model():
     assert lines[4] == "| broken | failed | – |"
     assert summarize(results)["pgp"]["minADE_5"][2] == 2
     assert format_table(results, columns=["minADE_5"]).splitlines()[0] == "| Model | minADE_5 |"
+
+
+def test_validation_kinematics_follow_the_caches_frequency(fixture_caches):
+    """Speeds are displacement × frequency: the same predictions at twice the rate have four times the
+    speed variance (AV2 caches are 10 Hz, not nuScenes' 2 Hz)."""
+    import torch
+
+    from predzoo.data.dataset import CacheDataset, make_loader
+    from predzoo.evaluation.evaluate import evaluate_loader
+    from predzoo.registry import build_predictor
+
+    torch.manual_seed(0)
+    model = build_predictor("gat2", "pgp", train_samples=20, eval_samples=20)
+    loader = make_loader(CacheDataset(fixture_caches[1]), 8)
+    at2, at4 = (evaluate_loader(model, loader, seed=0, frequency_hz=hz) for hz in (2.0, 4.0))
+    assert at4["minADE_10"] == at2["minADE_10"]
+    assert at4["var_speed_10"] == pytest.approx(4 * at2["var_speed_10"], rel=1e-9)
