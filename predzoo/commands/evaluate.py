@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
@@ -104,7 +103,7 @@ def evaluate_command(args: argparse.Namespace) -> int:
     from predzoo.checkpoints import load_model
     from predzoo.data.dataset import CacheDataset
     from predzoo.data.manifest import read_manifest
-    from predzoo.evaluation.metrics import format_table, json_metrics
+    from predzoo.evaluation.metrics import format_table, json_metrics, non_finite
     from predzoo.evaluation.scoring import score
     from predzoo.pipeline import DataSource, scoring_maps
 
@@ -134,7 +133,7 @@ def evaluate_command(args: argparse.Namespace) -> int:
             baseline=False,
             progress=lambda done, total: bar.update(task, completed=done),
         ).metrics
-    broken = [name for name, value in metrics.items() if not _finite(value)]
+    broken = non_finite(metrics)
     if broken:
         err_console.print(
             f"not finite: {', '.join(broken)} (the model predicted non-finite coordinates; they count as"
@@ -150,10 +149,6 @@ def evaluate_command(args: argparse.Namespace) -> int:
         columns = dataset_table_metrics(name)
         console.print(format_table({str(args.run): metrics}, columns), soft_wrap=True, highlight=False)
     return 0
-
-
-def _finite(value: object) -> bool:
-    return not isinstance(value, (int, float)) or math.isfinite(value)
 
 
 def _advancing(pairs: Iterable[Any], bar: Any, task: Any) -> Iterator[Any]:

@@ -11,7 +11,7 @@ CPU): no Python loop over samples, modes or points. Definitions (B samples, K mo
   decoder's. The devkit ranks with ``np.flip(np.argsort(probs))``, which reverses ties even where
   numpy's argsort is stable and leaves them to the machine's sorting kernel where it is not (AVX-512);
   so the submission writes strictly decreasing probabilities
-  (:func:`~devkit_probabilities`, a few ULPs at most) and the devkit
+  (:func:`devkit_probabilities`, a few ULPs at most) and the devkit
   sees this same order.
 - ``minADE_k``: the smallest mean pointwise L2 distance to the ground truth among the top-k modes;
   ``minFDE_k``: the same for the final point.
@@ -521,9 +521,12 @@ def devkit_probabilities(probs: np.ndarray) -> np.ndarray:
     return q
 
 
+def non_finite(metrics: Mapping[str, Any]) -> list[str]:
+    """The names of the metrics whose value is NaN or infinite (a model that predicted such points)."""
+    return [name for name, value in metrics.items() if isinstance(value, float) and not math.isfinite(value)]
+
+
 def json_metrics(metrics: Mapping[str, Any]) -> dict[str, Any]:
     """``metrics`` for JSON, which has no NaN or infinity: a non-finite value is written as null."""
-    return {
-        name: None if isinstance(value, float) and not math.isfinite(value) else value
-        for name, value in metrics.items()
-    }
+    broken = set(non_finite(metrics))
+    return {name: None if name in broken else value for name, value in metrics.items()}

@@ -9,8 +9,8 @@
 - ``full``: SUMO-town full on a workstation. ``paper``: exactly the paper's schedule, for real nuScenes on
   a GPU (appendix A.5-A.6: Adam at 1e-4, batch 32, 100 pre-training + 100 fine-tuning epochs).
 
-The short budgets use the reference's learning rate, 1e-3, which a sweep on SUMO-town quick confirmed
-(``benchmarks/RESULTS.md`` keeps the dated notes of each choice). Every budget names its trajectory
+The short budgets use the reference's learning rate, 1e-3, which a learning-rate sweep on SUMO-town
+quick confirmed for these budgets. Every budget names its trajectory
 samples (200 in training, 1,000 at evaluation, as the reference; 100 and 100 for ``tiny``): they are part
 of each run's config and so of its leaderboard key.
 """
