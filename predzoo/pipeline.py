@@ -140,7 +140,8 @@ def score_run(
         on_first_batch=lambda batch, pred: plot_first_samples(batch, pred, plots, model.decoder.name, PLOTS),
     )
     metrics, baseline = scores.metrics, scores.baseline
-    save_per_target(run_dir / PER_TARGET, scores.accumulator.tokens, scores.accumulator.per_sample())
+    tokens = scores.accumulator.tokens
+    save_per_target(run_dir / PER_TARGET, tokens, scores.accumulator.per_sample(), adapter.scene_of(tokens))
     (run_dir / "metrics.json").write_text(
         json.dumps(
             {

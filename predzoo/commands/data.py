@@ -64,7 +64,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=DEFAULT_DATASET,
         help=f"the dataset plugin whose format it is written in (default {DEFAULT_DATASET}; av2)",
     )
-    synth.add_argument("--preset", default="quick", help="quick (first run, CI) or full")
+    synth.add_argument(
+        "--preset",
+        default="quick",
+        help="quick (first run, CI), full, or leaderboard (many scenes, one target per agent and scene)",
+    )
     synth.add_argument("--seed", type=int, default=0)
     synth.set_defaults(func=run_synth)
 

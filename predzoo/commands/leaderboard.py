@@ -66,6 +66,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="DIR",
         help="join the outputs of several shards into --out and write the tables (trains nothing)",
     )
+    p.add_argument(
+        "--rescore",
+        action="store_true",
+        help="score every finished run of --out again from its kept best.pt (this predzoo's metrics, the "
+        "sweep's test split) and rewrite the tables (trains nothing)",
+    )
     _add_data_flags(p)
     p.add_argument(
         "--registry",
@@ -91,9 +97,14 @@ def _add_sweep_flags(p: argparse.ArgumentParser) -> None:
         "--tables",
         default="all",
         help="comma-separated: all, encoder (Table 2), decoder (Table 3), diversity (Tables 4, 5), "
-        "decoders (every registered decoder with gat2), or table names of registry.toml (default all)",
+        "decoders (every registered decoder with gat2), heads (PGP, MTP, MultiPath, CoverNet, MTR), or table names of registry.toml (default all)",
     )
-    p.add_argument("--preset", default="quick", help="SUMO-town preset when no --dataroot (quick, full)")
+    p.add_argument(
+        "--preset",
+        default="leaderboard",
+        help="SUMO-town preset when no --dataroot: leaderboard (240 / 96 / 120 scenes, one target per agent "
+        "and scene; the default), quick, full",
+    )
     p.add_argument(
         "--budget",
         default="quick",
@@ -225,8 +236,12 @@ def leaderboard_command(args: argparse.Namespace) -> int:
     from predzoo.leaderboard import Runner, write_report
     from predzoo.leaderboard.view import LeaderboardView
 
+    if args.merge and args.rescore:
+        raise PredzooError("--rescore works on one output folder (--out): re-score each shard, then --merge")
     if args.merge:
         return _merge_command(args)
+    if args.rescore:
+        return _rescore_command(args)
     plan, shard = _plan(args)
     if args.dry_run:
         _list_runs(plan, shard, args.out)
@@ -262,6 +277,38 @@ def _merge_command(args: argparse.Namespace) -> int:
         plan, records, args.out, shards, commands=_commands(args), machines=_machines(args)
     )
     return _summary(args.out, records, written)
+
+
+def _rescore_command(args: argparse.Namespace) -> int:
+    """``--rescore``: score --out's finished runs again from their best.pt and rewrite the report."""
+    from predzoo.leaderboard import write_report
+    from predzoo.leaderboard.rescore import rescore
+
+    with progress_bar() as bar:
+        task = bar.add_task("re-score", total=None)
+        cache_tasks: dict[str, Any] = {}
+
+        def cache_progress(split: str, done: int, total: int) -> None:
+            if split not in cache_tasks:
+                cache_tasks[split] = bar.add_task(f"cache {split}", total=None)
+            bar.update(cache_tasks[split], completed=done, total=total)
+
+        done = rescore(
+            args.out,
+            device=args.device,
+            workers=args.workers,
+            on_run=lambda rec, i, n: bar.update(
+                task, completed=i, total=n, description=f"re-score {rec.name}"
+            ),
+            cache_progress=cache_progress,
+        )
+    for name in done.without_checkpoint:
+        console.print(f"[yellow]kept as it was[/] {name}: no best.pt in its folder", highlight=False)
+    written = write_report(
+        done.plan, done.records, args.out, done.shards, commands=_commands(args), machines=[]
+    )
+    console.print(f"re-scored {len(done.rescored)} run(s) from their best.pt", highlight=False)
+    return _summary(args.out, done.records, written)
 
 
 def _plan(args: argparse.Namespace) -> tuple[Plan, tuple[int, int]]:

@@ -96,7 +96,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default="train,train_val,val",
         help="train, model-selection and test splits (comma-separated)",
     )
-    run.add_argument("--preset", default="quick", help="SUMO-town preset when no --dataroot (quick, full)")
+    run.add_argument(
+        "--preset", default="quick", help="SUMO-town preset when no --dataroot (quick, full, leaderboard)"
+    )
     run.add_argument("--seeds", type=int, default=1, help="train this many seeds and report mean ± std")
     run.add_argument("--out", type=Path, default=Path("runs"), help="parent folder of the run folders")
     run.add_argument("--workers", type=int, default=2, help="processes for cache preparation")

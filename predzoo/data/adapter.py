@@ -119,6 +119,12 @@ class DatasetAdapter(Configurable):
         """The sample of ``token`` and notes to count; ``SkipSample`` (one line) for a target that cannot be used."""
         raise NotImplementedError(f"{type(self).__name__}.build")
 
+    def scene_of(self, tokens: Sequence[str]) -> list[str]:
+        """The independent unit each target was drawn in (its scene, log or scenario), which the
+        leaderboard clusters its intervals by: targets of one scene share its traffic and often an agent.
+        By default every target is its own unit; a dataset with scenes overrides this."""
+        return list(tokens)
+
     def preload(self, tokens: Sequence[str]) -> None:
         """Load what ``tokens`` share (maps) before workers fork, so they share it; nothing by default."""
 

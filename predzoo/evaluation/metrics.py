@@ -65,6 +65,14 @@ prepended, so there are F steps ``d_t = p_t − p_{t−1}``:
   (``ddof = 0``, unweighted by probability) over the modes of final heading, average speed and
   average acceleration. A sample with a non-finite mode among them has NaN for all three, and so
   has their mean: there is no variance of points that are not points.
+  Why σ²acc lands about 20× below the paper's (0.3 against 5.3–6.7 m²/s⁴) while σ²speed is within 2×:
+  the average of the step accelerations telescopes to ``(s_F − s_1) / ((F − 1) Δt)``, the speed gained
+  over 5.5 s, so its variance over the modes is var(s_F − s_1) / 30.25 — a thirtieth of the spread of
+  the modes' speed changes, and necessarily far below σ²speed for modes that hold their speed. The
+  paper's σ²acc exceeds its σ²speed in both rows of Table 5, which no reading that averages a mode's
+  accelerations before the variance can give; a variance over the modes' unaveraged step accelerations
+  (their jitter included) could. The paper's code publishes no diversity metric, so predzoo keeps the
+  reading its words give and reports its values as not comparable with Table 5's.
 - ``lanes_10``: the number of distinct final lanes. Each mode's final point (global frame) goes to the
   nearest lane pose of the map's :class:`~predzoo.data.lane_graph.MapLaneGraph` whose yaw agrees with
   the mode's final heading within ``lane_yaw`` (π/4) and that lies within ``lane_max_dist`` (5 m) —

@@ -2,11 +2,13 @@
 
 Each finding is a claim about the sign of a difference between rows ("Traversals + LV goes off-road
 less than LV only"). It is judged by the paired interval of :mod:`~predzoo.leaderboard.stats` over
-seeds and test targets: **holds** when the 95 % interval of the difference lies on the paper's side of
-zero, **contradicted** when it lies on the other side, **inconclusive** when it contains zero (or a row
-has fewer than :data:`~predzoo.leaderboard.stats.MIN_SEEDS` seeds), **not measured** when a run it
-needs is missing or failed. A claim made of several comparisons (every traversal-conditioned decoder
-below every other; two encoder steps) holds when all of them hold and is contradicted when any is.
+seeds and scene-clustered test targets: **holds** when the interval of the difference lies on the
+paper's side of zero, **contradicted** when it lies on the other side, **inconclusive** when it contains
+zero (or a row has fewer than :data:`~predzoo.leaderboard.stats.MIN_SEEDS` seeds), **not measured** when
+a run it needs is missing or failed. A claim made of several comparisons (every traversal-conditioned
+decoder below every other; two encoder steps) is one family: its intervals are Holm-adjusted
+(:func:`~predzoo.leaderboard.stats.holm`, family-wise 95 %), and it holds when all of them hold and is
+contradicted when any is.
 
 Decoders are recognised by their plugin (``pgp``, ``traversal_only``, ``lv_only``, ...) with the
 :data:`~predzoo.leaderboard.plan.COMPARISON_ENCODER`; the encoder ablation by the preset names of
@@ -15,6 +17,7 @@ Decoders are recognised by their plugin (``pgp``, ``traversal_only``, ``lv_only`
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
@@ -29,6 +32,7 @@ from predzoo.leaderboard.stats import (
     PerTarget,
     align_per_target,
     combine,
+    holm,
     paired_interval,
     verdict,
 )
@@ -55,9 +59,13 @@ class Finding:
     detail: str
     #: the means it rests on, by combination label
     values: dict[str, float] = field(default_factory=dict)
-    #: each comparison it rests on: "A − B" → [estimate, low, high] of the difference (95 % interval;
-    #: ``None`` where not finite)
+    #: each comparison it rests on: "A − B" → [estimate, low, high] of the difference (Holm-adjusted
+    #: over the finding's comparisons; ``None`` where not finite)
     intervals: dict[str, list[float | None]] = field(default_factory=dict)
+    #: the same comparisons' unadjusted 95 % intervals
+    raw_intervals: dict[str, list[float | None]] = field(default_factory=dict)
+    #: each comparison's design effect (scene-clustered / i.i.d. variance of its test term; None unknown)
+    design_effects: dict[str, float | None] = field(default_factory=dict)
 
 
 def _label(c: Combo) -> str:
@@ -65,7 +73,8 @@ def _label(c: Combo) -> str:
 
 
 def compare(results: Results, targets: Targets, a: Combo, b: Combo, metric: str) -> Difference:
-    """The paired 95 % interval of ``metric``'s mean(a) − mean(b) (see :mod:`~predzoo.leaderboard.stats`)."""
+    """The paired, scene-clustered 95 % interval of ``metric``'s mean(a) − mean(b) (see
+    :mod:`~predzoo.leaderboard.stats`)."""
     groups, means = [], []
     for c in (a, b):
         runs = list(results.get(c, ()))
@@ -75,8 +84,8 @@ def compare(results: Results, targets: Targets, a: Combo, b: Combo, metric: str)
         keep = [i for i, r in enumerate(runs) if metric in r]
         groups.append([per[i] for i in keep])
         means.append([runs[i][metric] for i in keep])
-    ma, mb = align_per_target(groups, means, metric)
-    return paired_interval(ma, mb)
+    (ma, mb), clusters = align_per_target(groups, means, metric)
+    return paired_interval(ma, mb, clusters)
 
 
 class _Numbers:
@@ -102,23 +111,30 @@ class _Numbers:
     def claim(
         self, fid: str, claim: str, metric: str, pairs: Sequence[tuple[Combo, Combo]], expected: int
     ) -> Finding:
-        """Each pair (A, B) claims sign(mean A − mean B) == ``expected``; the finding combines them."""
-        verdicts, parts, intervals = [], [], {}
-        for a, b in pairs:
-            d = compare(self.results, self.targets, a, b, metric)
+        """Each pair (A, B) claims sign(mean A − mean B) == ``expected``; the pairs are one Holm family
+        and the finding combines their adjusted verdicts."""
+        raw = [compare(self.results, self.targets, a, b, metric) for a, b in pairs]
+        adjusted = holm(raw)
+        verdicts, parts, intervals, raws, effects = [], [], {}, {}, {}
+        for (a, b), d, r in zip(pairs, adjusted, raw, strict=True):
             v = verdict(d, expected)
             verdicts.append(v)
             key = f"{_label(a)} − {_label(b)}"
-            intervals[key] = d.bounds()
+            intervals[key], raws[key] = d.bounds(), r.bounds()
+            effects[key] = d.design_effect if math.isfinite(d.design_effect) else None
             seeds = f"{d.seeds[0]} vs {d.seeds[1]} seeds" + (
                 f", {d.targets} paired targets" if d.targets else ", seed means"
             )
-            parts.append(f"{key} = {d.text(4)} ({seeds}): {v}")
+            if d.clusters:
+                seeds += f" in {d.clusters} scenes (design effect {d.design_effect:.1f})"
+            level = f", {d.level:.1%} Holm interval of {len(pairs)}" if len(pairs) > 1 else ""
+            parts.append(f"{key} = {d.text(4)} ({seeds}{level}): {v}")
         combos = dict.fromkeys(c for pair in pairs for c in pair)
         values = {_label(c): m for c in combos if (m := self.mean(c, metric)) is not None}
         side = "<" if expected < 0 else ">"
-        detail = f"{metric}, claim A {side} B, 95 % interval of A − B: " + "; ".join(parts)
-        return Finding(fid, claim, combine(verdicts), detail, values, intervals)
+        family = "family-wise 95 % interval" if len(pairs) > 1 else "95 % interval"
+        detail = f"{metric}, claim A {side} B, {family} of A − B: " + "; ".join(parts)
+        return Finding(fid, claim, combine(verdicts), detail, values, intervals, raws, effects)
 
 
 def _not_measured(fid: str, claim: str, need: str) -> Finding:

@@ -48,6 +48,7 @@ TABLE_GROUPS: dict[str, tuple[str, ...]] = {
     "decoder": ("decoder_ablation",),
     "diversity": ("lateral_diversity", "longitudinal_diversity"),
     "decoders": (COMPARISON_TABLE,),
+    "heads": ("heads",),
 }
 
 

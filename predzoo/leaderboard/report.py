@@ -52,7 +52,20 @@ from predzoo.leaderboard.runner import (
     read_recorded,
     write_runs_json,
 )
-from predzoo.leaderboard.stats import HOLDS, INCONCLUSIVE, MIN_SEEDS, PerTarget, t_interval, verdict
+from predzoo.leaderboard.stats import (
+    HOLDS,
+    INCONCLUSIVE,
+    MIN_SEEDS,
+    PAPER_ROUNDING,
+    PerTarget,
+    adjusted_p_values,
+    align_per_target,
+    holm,
+    paper_claim,
+    row_interval,
+    t_interval,
+    verdict,
+)
 from predzoo.leaderboard.worker import STATUS, read_json, write_json
 from predzoo.registry import get_dataset_cls
 from predzoo.run_config import RunConfig
@@ -70,6 +83,21 @@ class RowResult:
     metrics: list[dict[str, float]]
     records: list[RunRecord]
     baseline: bool = False
+    #: the finished seeds' per-target values, in the order of ``metrics`` (empty: none loaded)
+    per_target: list[PerTarget] = dataclasses.field(default_factory=list)
+
+    def half_width(self, metric: str) -> float | None:
+        """The cell's 95 % half-width over seeds and scene-clustered test targets (over seeds alone where
+        per-target values are missing); None for one seed."""
+        means = [x[metric] for x in self.metrics if metric in x]
+        if len(means) < 2:
+            return None
+        per = self.per_target if len(self.per_target) == len(self.metrics) else [None] * len(self.metrics)
+        (matrix,), clusters = align_per_target([per], [means], metric)
+        if matrix.shape[1] == 1:
+            return t_interval(means)[1]
+        d = row_interval(matrix, clusters)
+        return (d.high - d.low) / 2
 
     @property
     def total(self) -> int:
@@ -149,7 +177,9 @@ def table_results(plan: Plan, table: Table, records: Sequence[RunRecord]) -> lis
     rows = []
     for row in table.rows:
         mine = [recs[r.key] for r in plan.runs_of(row.combo) if r.key in recs]
-        rows.append(RowResult(row, [r.metrics for r in mine if r.state == DONE and r.metrics], mine))
+        done = [r for r in mine if r.state == DONE and r.metrics]
+        per = [load_per_target(Path(r.run_dir) / PER_TARGET) if r.run_dir else None for r in done]
+        rows.append(RowResult(row, [r.metrics for r in done], mine, per_target=per))
     if table.baseline:
         base = baseline_metrics(plan, records)
         if base is not None:
@@ -197,8 +227,8 @@ def markdown_table(table: Table, rows: Sequence[RowResult]) -> str:
                 mean, _, n = stats[m]
                 shown = _fmt(mean)
                 cell = f"**{shown}**" if best.get(m) == shown and not r.baseline else shown
-                if n > 1:
-                    cell += f" ± {_fmt(t_interval([x[m] for x in r.metrics if m in x])[1])}"
+                if n > 1 and (half := r.half_width(m)) is not None:
+                    cell += f" ± {_fmt(half)}"
             if m in r.row.paper:
                 cell += f" [{_paper(r.row.paper[m])}]"
             cells.append(cell)
@@ -227,7 +257,7 @@ def csv_table(table: Table, rows: Sequence[RowResult]) -> str:
         ]
         for m in table.metrics:
             mean, std, n = stats[m] if stats and m in stats else (None, None, 0)
-            half = t_interval([x[m] for x in r.metrics if m in x])[1] if n > 1 else None
+            half = r.half_width(m) if n > 1 else None
             line += [
                 repr(mean) if mean is not None else "",
                 repr(std) if n > 1 else "",
@@ -250,13 +280,16 @@ def comparisons(
 ) -> list[dict[str, Any]]:
     """Each measured row minus the full model (:data:`~predzoo.leaderboard.plan.FULL_MODEL`), per metric.
 
-    Per metric: the estimate and 95 % interval (:func:`~predzoo.leaderboard.stats.paired_interval`), the seeds and paired targets it
-    used, the paper's difference (where the paper has both values) and the verdict on its sign.
+    Per metric: the estimate and unadjusted 95 % interval
+    (:func:`~predzoo.leaderboard.stats.paired_interval`, seeds and scene-clustered paired targets), its
+    design effect, the seeds, targets and scenes it used, the paper's difference, and, where that
+    difference is a claim (:func:`~predzoo.leaderboard.stats.paper_claim`), the Holm-adjusted interval
+    over the table's claims and the verdict on the paper's sign from it.
     """
     full = next((r for r in rows if not r.baseline and r.row.combo == FULL_MODEL and r.metrics), None)
     if full is None:
         return []
-    out = []
+    out, claimed = [], []
     for r in rows:
         if r.baseline or not r.metrics or r.row.combo == FULL_MODEL:
             continue
@@ -267,7 +300,6 @@ def comparisons(
             d = compare(results, targets, r.row.combo, FULL_MODEL, m)
             p_row, p_full = r.row.paper.get(m), full.row.paper.get(m)
             paper = None if p_row is None or p_full is None else p_row - p_full
-            expected = 0 if not paper else (1 if paper > 0 else -1)
             estimate, low, high = d.bounds()
             cells[m] = {
                 "estimate": estimate,
@@ -275,11 +307,31 @@ def comparisons(
                 "high": high,
                 "seeds": list(d.seeds),
                 "targets": d.targets,
+                "scenes": d.clusters,
+                "design_effect": d.design_effect if math.isfinite(d.design_effect) else None,
+                "p": d.p_value(),
                 "paper": paper,
-                "verdict": verdict(d, expected) if expected else None,
+                "claim": paper_claim(paper) != 0,
+                "verdict": None,
             }
+            if expected := paper_claim(paper):
+                claimed.append((cells[m], d, expected))
         out.append(
             {"label": r.row.label, "encoder": r.row.encoder, "decoder": r.row.decoder, "metrics": cells}
+        )
+    adjusted = holm([d for _, d, _ in claimed])
+    for (cell, raw, expected), adj, p_adj in zip(
+        claimed, adjusted, adjusted_p_values([d for _, d, _ in claimed]), strict=True
+    ):
+        _, low, high = adj.bounds()
+        cell.update(
+            adjusted_low=low,
+            adjusted_high=high,
+            adjusted_level=adj.level,
+            p_adjusted=p_adj,
+            family=len(claimed),
+            raw_verdict=verdict(raw, expected),
+            verdict=verdict(adj, expected),
         )
     return out
 
@@ -294,13 +346,14 @@ def comparison_markdown(table: Table, comps: Sequence[dict[str, Any]]) -> str:
             if x is None or x["estimate"] is None:
                 cells.append("–")
                 continue
+            low, high = (x["adjusted_low"], x["adjusted_high"]) if x["verdict"] else (x["low"], x["high"])
             cell = f"{x['estimate']:+.{DIGITS}f} " + (
-                "[no interval]"
-                if x["low"] is None or x["high"] is None
-                else f"[{x['low']:+.{DIGITS}f}, {x['high']:+.{DIGITS}f}]"
+                "[no interval]" if low is None or high is None else f"[{low:+.{DIGITS}f}, {high:+.{DIGITS}f}]"
             )
             if x["verdict"]:
                 cell += f" {MARKS[x['verdict']]} ({x['paper']:+.2f})"
+            elif x["paper"] is not None:
+                cell += f" · ({x['paper']:+.2f})"
             cells.append(cell)
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -386,6 +439,7 @@ def write_report(
         "",
         *(_finding_line(f) for f in found),
         "",
+        *intervals_section(found),
     ]
     parts += convergence_section(plan, records, out, plots, written)
     if plan.data.preset:
@@ -414,16 +468,20 @@ def _table_section(
     written[f"{table.name}.md"] = out / "tables" / f"{table.name}.md"
     written[f"{table.name}.csv"] = out / "tables" / f"{table.name}.csv"
     section = f"## {table.title}\n\n{md}\n"
-    shown = {(r.row.label if not r.baseline else "constant velocity"): r.metrics for r in rows if r.metrics}
+    shown = {(r.row.label if not r.baseline else "constant velocity"): r for r in rows if r.metrics}
     if plots and shown:
         section += _metric_bars(table, shown, out, written)
     if comps:
         full = " + ".join(FULL_MODEL)
+        family = max((x.get("family", 0) for c in comps for x in c["metrics"].values()), default=0)
         section += (
-            f"\nDifference from the full model ({full}), row − full: mean and 95 % interval "
-            "over seeds and paired test targets (training noise and test-target sampling); ✓ / ✗ / ?: the paper's sign of the "
-            "difference (in brackets) holds / is contradicted / is inconclusive here"
-            f" (inconclusive whenever a row has fewer than {MIN_SEEDS} seeds).\n\n"
+            f"\nDifference from the full model ({full}), row − full: mean and interval over seeds and "
+            "paired test targets clustered by scene. ✓ / ✗ / ?: the paper's sign of the difference (in "
+            "brackets) holds / is contradicted / is inconclusive here (inconclusive whenever a row has "
+            f"fewer than {MIN_SEEDS} seeds); these {family} claimed cells are one family, their intervals "
+            "Holm-adjusted (family-wise 95 %; each cell's own level in comparisons.json, beside its "
+            f"unadjusted interval). · (bracketed): the paper's difference is within its printed rounding "
+            f"(±{PAPER_ROUNDING:.2f}), so no claim: the unadjusted 95 % interval is shown and not judged.\n\n"
             f"{comparison_markdown(table, comps)}\n"
         )
         if plots:
@@ -431,18 +489,20 @@ def _table_section(
     return section
 
 
-def _metric_bars(
-    table: Table, shown: dict[str, list[dict[str, float]]], out: Path, written: dict[str, Path]
-) -> str:
-    """Bar charts of the table's columns, with each row's 95 % interval over seeds as error bars."""
+def _metric_bars(table: Table, shown: dict[str, RowResult], out: Path, written: dict[str, Path]) -> str:
+    """Bar charts of the table's columns, with each row's cell interval (seeds and scenes) as error bars."""
     from predzoo.plots import plot_metrics_bars
 
     errors = {
-        label: {m: t_interval([x[m] for x in ms if m in x])[1] for m in table.metrics}
-        for label, ms in shown.items()
+        label: {m: h for m in table.metrics if (h := r.half_width(m)) is not None}
+        for label, r in shown.items()
     }
     png = plot_metrics_bars(
-        shown, table.metrics, out / "plots" / f"{table.name}.png", title=table.title, errors=errors
+        {label: r.metrics for label, r in shown.items()},
+        table.metrics,
+        out / "plots" / f"{table.name}.png",
+        title=table.title,
+        errors=errors,
     )
     written[f"{table.name}.png"] = png
     return f"\n![{table.caption}](plots/{table.name}.png)\n"
@@ -497,7 +557,8 @@ def _sweep_lines(records: Sequence[RunRecord], commands: list[str], machines: li
 
 def _cells_legend() -> str:
     return (
-        f"Cells: mean ± the half-width of the 95 % t-interval over the finished seeds, [the paper's value]; "
+        "Cells: mean over the finished seeds ± the half-width of its 95 % interval (training noise over "
+        "seeds and test sampling over scenes, see *How the intervals are computed*), [the paper's value]; "
         f"**bold**: the best of the column "
         f"(lowest; highest for {', '.join(sorted(HIGHER_IS_BETTER))}). The paper's values are on nuScenes "
         "with its full schedule: on other data or budgets compare orderings, not values."
@@ -626,6 +687,45 @@ drivable area is its roads' lanes and its junctions, with no shoulder or wider r
 A verdict of "holds" or "contradicted" speaks for this data and this training budget only."""
 
 
+#: the method paragraph of every report: what a reviewer needs to check an interval by hand
+INTERVALS_METHOD = f"""## How the intervals are computed
+
+Every interval adds two variances. *Training noise*: the spread of each row's seed means, s² / S per row
+(seed s of one row and seed s of another are unrelated models). *Test sampling*: the variance of the mean
+of the per-target values over the test targets — for a difference, of the paired difference of the two
+rows' seed-averaged values, target by target, so the spread between easy and hard targets cancels.
+Targets of one scene share its traffic and map, and one agent is a target at many times, so the test term
+is cluster-robust over scenes: G/(G−1) · Σ_g (Σ_(t in scene g) (d_t − d̄))² / N² for N targets in G
+scenes, with G − 1 degrees of freedom; its ratio to the i.i.d. term var(d)/N is the *design effect*. The
+interval is Student-t with the Welch–Satterthwaite degrees of freedom of the sum. A verdict needs
+{MIN_SEEDS} seeds a row. The paper prints two decimals without intervals, so a paper difference within
+±{PAPER_ROUNDING:.2f} is no claim and is not judged. Families: each table's claimed cells, and each
+finding's comparisons, are Holm–Bonferroni families (family-wise 95 %): sorted by p-value, the i-th of m
+is decided at 5 % / (m − i + 1) while every earlier one was; each adjusted interval is that step's
+interval. `comparisons.json` holds, per cell, the unadjusted interval, p-value, design effect, scenes,
+and the adjusted interval, level, p-value and verdict; `findings.json` the same per finding."""
+
+
+def intervals_section(found: Sequence[Finding]) -> list[str]:
+    """The method paragraph, then the design effect of each finding's comparisons (how much the scene
+    clustering widened them), where the runs' files know their scenes."""
+    lines = [INTERVALS_METHOD, ""]
+    effects = [(f.id, k, v) for f in found for k, v in f.design_effects.items() if v is not None]
+    if effects:
+        lines += [
+            "Design effect (scene-clustered / i.i.d. variance of the test term) of the findings' comparisons:",
+            "",
+            *(f"- {fid}: {key}: {value:.1f}" for fid, key, value in effects),
+            "",
+        ]
+    else:
+        lines += [
+            "These runs' per-target files do not know their scenes: targets counted as independent.",
+            "",
+        ]
+    return lines
+
+
 def _finding_line(f: Finding) -> str:
     return f"- **{f.status}** — {f.claim}: {f.detail}"
 
@@ -658,11 +758,11 @@ def merge(dirs: Sequence[Path]) -> tuple[Plan, list[RunRecord], list[str]]:
         raise PredzooError("--merge needs at least one leaderboard output folder")
     plan, records, shards = load_output(dirs[0])
     ident = plan.identity()
-    _found_in(dirs[0], records)
+    found_in(dirs[0], records)
     merged = {r.key: r for r in records}
     for d in dirs[1:]:
         other, recs, more = load_output(d)
-        _found_in(d, recs)
+        found_in(d, recs)
         theirs = other.identity()
         if theirs != ident:
             differ = ", ".join(k for k in ident if ident[k] != theirs[k])
@@ -679,7 +779,7 @@ def merge(dirs: Sequence[Path]) -> tuple[Plan, list[RunRecord], list[str]]:
     return plan, ordered, shards
 
 
-def _found_in(folder: Path, records: Sequence[RunRecord]) -> None:
+def found_in(folder: Path, records: Sequence[RunRecord]) -> None:
     """Point each record's ``run_dir`` at its folder under ``folder`` where it is there, so a shard
     output copied off the cluster still gives the merge its ``per_target.npz``; its worker time and
     attempts then come from the run's own ``status.json``, as the wall time's spans do."""

@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
-# Copy a leaderboard output's light files (no checkpoints, sample plots or event files) into this folder,
-# so that a sweep spanning several sittings keeps its finished runs in git. With --unfinished, the runs
-# still training also keep best.pt and last.pt, so the next sitting continues them where they were
-# (for the last copy of a sitting, once the sweep is stopped).
+# Copy a leaderboard output's light files and each finished run's best.pt (no last.pt, sample plots or
+# event files) into this folder, so that a sweep spanning several sittings keeps its finished runs in git
+# and `predzoo leaderboard --rescore` can score them again. With --unfinished, the runs still training
+# also keep best.pt and last.pt, so the next sitting continues them where they were (for the last copy
+# of a sitting, once the sweep is stopped).
 #   bash results/leaderboard/sync.sh /work/lb-converged [--unfinished]
 set -euo pipefail
 src=${1:?usage: sync.sh LEADERBOARD_OUT [--unfinished]}
@@ -18,7 +19,8 @@ for run in runs/*/; do
     done
     case "$run" in runs/gat2-*-seed0-*) if [ -f "$run/curves.png" ]; then cp "$run/curves.png" "$dst/$run"; fi ;; esac
     if [ -f "$run/metrics.json" ]; then
-        rm -f "$dst/$run/best.pt" "$dst/$run/last.pt"
+        rm -f "$dst/$run/last.pt"
+        cp "$run/best.pt" "$dst/$run"
     else  # last.pt first: the trainer writes best.pt before last.pt, so this best.pt is never older
         for f in last.pt best.pt; do if [ -f "$run$f" ]; then cp "$run$f" "$dst/$run"; fi; done
     fi

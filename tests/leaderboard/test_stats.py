@@ -9,14 +9,19 @@ import math
 import numpy as np
 import pytest
 
-from predzoo.evaluation.per_target import load_per_target, save_per_target
+from predzoo.evaluation.per_target import PerTargetValues, load_per_target, save_per_target
 from predzoo.leaderboard.stats import (
     CONTRADICTED,
     HOLDS,
     INCONCLUSIVE,
+    Difference,
+    adjusted_p_values,
     align_per_target,
     combine,
+    holm,
     paired_interval,
+    paper_claim,
+    row_interval,
     t_interval,
     t_quantile,
     verdict,
@@ -112,17 +117,32 @@ def test_align_per_target_pairs_targets_by_token_and_falls_back_to_seed_means():
     t2 = np.array(["c", "a", "b"])  # the same targets in another order
     x = {"m": np.array([1.0, 2.0, 3.0])}
     y = {"m": np.array([30.0, 10.0, 20.0])}
-    ma, mb = align_per_target([[(t1, x)], [(t2, y)]], [[2.0], [20.0]], "m")
-    assert ma.tolist() == [[1.0, 2.0, 3.0]] and mb.tolist() == [[10.0, 20.0, 30.0]]
-    ma, mb = align_per_target([[(t1, x), None], [(t2, y)]], [[2.0, 2.5], [20.0]], "m")
+    (ma, mb), clusters = align_per_target(
+        [[PerTargetValues(t1, x)], [PerTargetValues(t2, y)]], [[2.0], [20.0]], "m"
+    )
+    assert ma.tolist() == [[1.0, 2.0, 3.0]] and mb.tolist() == [[10.0, 20.0, 30.0]] and clusters is None
+    # scenes travel with their targets into the common order
+    s1, s2 = np.array(["S", "S", "T"]), np.array(["T", "S", "S"])
+    _, clusters = align_per_target(
+        [[PerTargetValues(t1, x, s1)], [PerTargetValues(t2, y, s2)]], [[2.0], [20.0]], "m"
+    )
+    assert clusters.tolist() == ["S", "S", "T"]
+    (ma, mb), _ = align_per_target(
+        [[PerTargetValues(t1, x), None], [PerTargetValues(t2, y)]], [[2.0, 2.5], [20.0]], "m"
+    )
     assert ma.tolist() == [[2.0], [2.5]] and mb.tolist() == [[20.0]]
 
 
 def test_per_target_file_round_trip(tmp_path):
     path = save_per_target(tmp_path / "per_target.npz", ["x", "y"], {"minADE_10": np.array([1.5, 2.5])})
-    tokens, values = load_per_target(path)
+    tokens, values, scenes = load_per_target(path)
     assert tokens.tolist() == ["x", "y"] and values["minADE_10"].dtype == np.float32
-    assert values["minADE_10"].tolist() == [1.5, 2.5]
+    assert values["minADE_10"].tolist() == [1.5, 2.5] and scenes is None  # a file from before scenes
+    path = save_per_target(path, ["x", "y"], {"minADE_10": np.array([1.5, 2.5])}, scenes=["s1", "s1"])
+    loaded = load_per_target(path)
+    assert loaded.scenes.tolist() == ["s1", "s1"] and list(loaded.values) == ["minADE_10"]
+    with pytest.raises(ValueError, match="1 scenes for 2 targets"):
+        save_per_target(path, ["x", "y"], {"minADE_10": np.array([1.5, 2.5])}, scenes=["s1"])
     assert load_per_target(tmp_path / "missing.npz") is None
 
 
@@ -148,3 +168,91 @@ def test_no_spread_decides_nothing_and_a_nan_target_is_left_out():
     d, kept = paired_interval(with_nan, b), paired_interval(np.delete(a, 7, 1), np.delete(b, 7, 1))
     assert (d.estimate, d.low, d.high, d.targets) == (kept.estimate, kept.low, kept.high, kept.targets)
     assert math.isnan(paired_interval(np.full((2, 2), np.nan), b[:, :2]).estimate)
+
+
+def scene_rows(rng, scenes, per_scene, delta, seeds=3):
+    """Rows A and B where every target of a scene has the same value: its scene's draw."""
+    level = rng.normal(0, 1, scenes)
+    gap = rng.normal(delta, 0.3, scenes)  # the rows' difference varies by scene, not within one
+    a = np.stack([np.repeat(level, per_scene) + rng.normal(0, 0.01) for _ in range(seeds)])
+    b = np.stack([np.repeat(level + gap, per_scene) + rng.normal(0, 0.01) for _ in range(seeds)])
+    return a, b, np.repeat(np.arange(scenes), per_scene).astype(str)
+
+
+def test_scene_clustered_width_follows_the_scenes_not_the_targets():
+    """All targets of a scene equal: 20 scenes of 50 targets carry the information of 20 values. The
+    clustered interval equals the one over the 20 scene values, and more targets per scene leave it as it
+    is, while the i.i.d. interval shrinks as if each copy were a new draw."""
+    rng = np.random.default_rng(7)
+    a, b, scenes = scene_rows(rng, 20, 50, 0.2)
+    clustered, iid = paired_interval(b, a, scenes), paired_interval(b, a)
+    per_scene = paired_interval(b[:, ::50], a[:, ::50])  # one target a scene: the 20 independent values
+    assert clustered.clusters == 20 and iid.clusters == 0
+    assert clustered.high - clustered.low == pytest.approx(per_scene.high - per_scene.low, rel=1e-9)
+    assert clustered.estimate == pytest.approx(per_scene.estimate)
+    assert (iid.high - iid.low) < 0.25 * (clustered.high - clustered.low)
+    # the design effect of identical targets within a scene: (N − 1) / (G − 1), about the scene size
+    assert clustered.design_effect == pytest.approx(999 / 19)
+    more = paired_interval(np.repeat(b, 2, axis=1), np.repeat(a, 2, axis=1), np.repeat(scenes, 2))
+    assert more.high - more.low == pytest.approx(clustered.high - clustered.low, rel=1e-9)
+    # one target a scene is the i.i.d. interval exactly
+    tokens = np.arange(a.shape[1]).astype(str)
+    same = paired_interval(b, a, tokens)
+    assert (same.low, same.high) == pytest.approx((iid.low, iid.high), rel=1e-12)
+    # a cell's interval clusters the same way
+    cell, cell_iid = row_interval(b, scenes), row_interval(b)
+    assert cell.estimate == pytest.approx(b.mean()) and (cell.high - cell.low) > 4 * (
+        cell_iid.high - cell_iid.low
+    )
+
+
+def test_scene_clustered_coverage_is_95_percent():
+    """Known truth 0.2 with between-scene variation of the gap: clustered intervals cover about 95 %, the
+    i.i.d. ones far less."""
+    rng = np.random.default_rng(8)
+    hits = iid_hits = 0
+    trials = 400
+    for _ in range(trials):
+        a, b, scenes = scene_rows(rng, 30, 20, 0.2)
+        b = b + rng.normal(0, 0.05, b.shape)  # a little noise within the scene too
+        hits += (d := paired_interval(b, a, scenes)).low <= 0.2 <= d.high
+        iid_hits += (d := paired_interval(b, a)).low <= 0.2 <= d.high
+    assert 0.92 <= hits / trials <= 0.99, hits / trials
+    assert iid_hits / trials < 0.6, iid_hits / trials
+
+
+def known(p: float, seeds: int = 3) -> Difference:
+    """A difference whose two-sided p-value is ``p`` (normal: df huge, se 1)."""
+    from scipy.stats import norm
+
+    z = float(norm.isf(p / 2))
+    return Difference(z, z - 1.96, z + 1.96, (seeds, seeds), 100, se=1.0, df=1e12)
+
+
+def test_holm_by_hand():
+    """p = .01, .04, .03, .005 (m = 4): .005 ≤ .05/4 and .01 ≤ .05/3 are decided, .03 > .05/2 stops it,
+    so .04 is not decided either; adjusted p = .02, .06, .06, .02."""
+    diffs = [known(0.01), known(0.04), known(0.03), known(0.005)]
+    assert [d.p_value() for d in diffs] == pytest.approx([0.01, 0.04, 0.03, 0.005], rel=1e-6)
+    adjusted = holm(diffs)
+    assert [d.side() for d in adjusted] == [1, 0, 0, 1]
+    assert [verdict(d, +1) for d in diffs] == [HOLDS] * 4  # each alone at 95 %
+    assert [verdict(d, +1) for d in adjusted] == [HOLDS, INCONCLUSIVE, INCONCLUSIVE, HOLDS]
+    assert [d.level for d in adjusted] == pytest.approx(
+        [1 - 0.05 / 3, 1 - 0.05 / 2, 1 - 0.05 / 2, 1 - 0.05 / 4]
+    )
+    assert adjusted_p_values(diffs) == pytest.approx([0.03, 0.06, 0.06, 0.02], rel=1e-6)
+    # a family of one is the unadjusted interval
+    (alone,) = holm([diffs[1]])
+    assert (alone.low, alone.high, alone.level) == pytest.approx(
+        (diffs[1].low, diffs[1].high, 0.95), abs=1e-3
+    )
+    # a one-seed comparison is in the family (m counts it) but never decided
+    mixed = holm([known(1e-9, seeds=1), known(0.02)])
+    assert verdict(mixed[0], +1) == INCONCLUSIVE and mixed[1].level == pytest.approx(1 - 0.05 / 2)
+
+
+def test_paper_differences_at_rounding_level_are_no_claim():
+    assert paper_claim(None) == 0
+    assert paper_claim(1.02 - 1.03) == 0 and paper_claim(0.01) == 0 and paper_claim(-0.0) == 0
+    assert paper_claim(1.31 - 1.35) == -1 and paper_claim(0.02) == 1

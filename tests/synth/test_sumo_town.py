@@ -268,3 +268,31 @@ def test_presets_fit_the_splits() -> None:
         assert preset.end_s() > preset.warmup_s
     assert {m.map_name for m in PRESETS["full"].maps} == set(MAP_SIZES)
     assert SPLIT_CAPACITY == {"train": 500, "train_val": 200, "val": 150}
+
+
+def test_the_leaderboard_preset_has_the_scenes_a_reviewer_asks_for() -> None:
+    lb = PRESETS["leaderboard"]
+    scenes = {s: lb.slots[s] * lb.egos_per_slot * len(lb.maps) for s in SPLITS}
+    assert scenes["train"] >= 200 and scenes["train_val"] >= 40 and scenes["val"] >= 120
+    assert lb.target_every_s is not None and lb.target_every_s >= 20.0  # one target per agent and scene
+
+
+def test_thinning_keeps_one_target_per_agent_and_window_reproducibly() -> None:
+    from predzoo.synth.nuscenes_format import SceneRecord
+    from predzoo.synth.sumo_town.targets import thin_targets
+
+    stamps = (np.arange(41) * 500_000).astype(np.int64)  # 20 s at 2 Hz
+    scene = SceneRecord("scene-0001", "boston-seaport", stamps, np.zeros((41, 3)), [])
+    targets = [(key, f) for f in range(1, 29) for key in ("a", "b")] + [("c", 30)]  # by frame, then agent
+    once = thin_targets(scene, targets, 20.0, seed=0)
+    assert sorted(k for k, _ in once) == ["a", "b", "c"] and ("c", 30) in once  # one each, any frame
+    assert once == [t for t in targets if t in once]  # the original order
+    assert once == thin_targets(scene, targets, 20.0, seed=0)
+    draws = {tuple(thin_targets(scene, targets, 20.0, seed=s)) for s in range(20)}
+    assert len(draws) > 5  # the frame is drawn, not always the first
+    every2 = thin_targets(scene, targets, 2.0, seed=0)  # 2 s windows: frames 1-4, 5-8, ... of 28 frames
+    assert sum(k == "a" for k, _ in every2) == 7
+    frames = sorted(f for k, f in every2 if k == "a")
+    assert [(f - 1) // 4 for f in frames] == list(range(7))  # one in each window
+    with pytest.raises(ValueError, match="positive"):
+        thin_targets(scene, targets, 0.0, seed=0)

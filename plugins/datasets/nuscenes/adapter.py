@@ -15,7 +15,7 @@ import gc
 import io
 import json
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
@@ -192,6 +192,19 @@ class NuScenesAdapter(DatasetAdapter):
         """The distinct maps the tokens' samples lie on, sorted."""
         found = {self.index.map_of_sample(t.rpartition("_")[2]) for t in tokens}
         return sorted(m for m in found if m)
+
+    def scene_of(self, tokens: Sequence[str]) -> list[str]:
+        """The scene token of each ``instance_sample`` token, from the ``sample`` table (read as JSON, so
+        scoring does not load the devkit's every table for it)."""
+        path = self.dataroot / self.version / "sample.json"
+        try:
+            scene = {row["token"]: row["scene_token"] for row in json.loads(path.read_text())}
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise DatarootError(f"{path}: cannot read the samples' scenes ({exc})") from exc
+        missing = [t for t in tokens if t.rpartition("_")[2] not in scene]
+        if missing:
+            raise DatarootError(f"{path} has no sample for {len(missing)} target(s), e.g. {missing[0]!r}")
+        return [scene[t.rpartition("_")[2]] for t in tokens]
 
     def preload(self, tokens: list[str]) -> None:
         """Build the lane graphs of the maps ``tokens`` lie on (before workers fork, so they share them)."""

@@ -19,7 +19,8 @@ class Preset:
     one window per split, train first, then train_val, then val, ``split_gap_s`` apart. So the splits are
     disjoint in time on every map and val is never a copy of train. Each window holds ``slots[split]``
     time slots of one 20 s scene each, with up to ``egos_per_slot`` egos per slot at least
-    ``ego_separation_m`` apart.
+    ``ego_separation_m`` apart. ``target_every_s`` thins the prediction targets to one per agent per that
+    many seconds (:mod:`.targets`); None keeps every target the challenge's rule allows.
     """
 
     name: str
@@ -31,6 +32,7 @@ class Preset:
     agent_radius_m: float = 90.0  # annotate every agent within this distance of the ego
     split_gap_s: float = 10.0
     slot_s: float = 21.0  # 20 s scene + 1 s so consecutive scenes share no sample
+    target_every_s: float | None = None
 
     def end_s(self) -> float:
         total = sum(self.slots[s] for s in SPLITS) * self.slot_s + (len(SPLITS) - 1) * self.split_gap_s
@@ -130,6 +132,15 @@ PRESETS: dict[str, Preset] = {
         maps=(BOSTON_GRID, ONENORTH_SPIDER, HOLLAND_RANDOM, QUEENSTOWN_ARTERIAL),
         slots={"train": 20, "train_val": 8, "val": 10},
         warmup_s=200.0,
+    ),
+    # the leaderboard's: full's 240 / 96 / 120 scenes, one target per agent and scene (a scene lasts 20 s),
+    # so an epoch costs about what quick's does while the test split holds ten times its scenes
+    "leaderboard": Preset(
+        name="leaderboard",
+        maps=(BOSTON_GRID, ONENORTH_SPIDER, HOLLAND_RANDOM, QUEENSTOWN_ARTERIAL),
+        slots={"train": 20, "train_val": 8, "val": 10},
+        warmup_s=200.0,
+        target_every_s=20.0,
     ),
     # unit tests: one small map, a few scenes
     "tiny": Preset(

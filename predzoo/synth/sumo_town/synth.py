@@ -32,6 +32,7 @@ from .demand import build_demand
 from .network import NetSpec, build_network, read_network
 from .presets import PRESETS, SPLIT_CAPACITY, SPLITS, Preset
 from .simulate import STEP_S, read_fcd, run_sumo
+from .targets import thin_targets
 from .tools import SumoError, SumoTools
 
 VERSION = "v1.0-trainval"
@@ -287,6 +288,8 @@ def synthesize(
         scenes = _name_scenes(results)
         report("write", 0.75)
         targets = {s.name: writer.default_prediction_targets(s) for s in scenes}
+        if spec.target_every_s is not None:
+            targets = {s.name: thin_targets(s, targets[s.name], spec.target_every_s, seed) for s in scenes}
         writer.write_dataroot(partial, VERSION, [r.layers for r in results], scenes, targets)
         return {
             "generator": "predzoo SUMO-town",
@@ -340,10 +343,11 @@ def _counts(scenes: list[SceneRecord], targets: dict[str, list[tuple[str, int]]]
     train = names["train"]
     split_of = {n: "train" for n in train[200:]} | {n: "train_val" for n in train[:200]}
     split_of |= {n: "val" for n in names["val"]}
-    out: dict = {s: {"scenes": 0, "samples": 0} for s in SPLITS}
+    out: dict = {s: {"scenes": 0, "samples": 0, "agents": 0} for s in SPLITS}
     for scene in scenes:
         split = split_of[scene.name]
         out[split]["scenes"] += 1
         out[split]["samples"] += len(targets[scene.name])
+        out[split]["agents"] += len({key for key, _ in targets[scene.name]})  # a track is one scene's
     out["annotations"] = int(sum(len(a.poses) for s in scenes for a in s.agents))
     return out
