@@ -44,6 +44,7 @@ from predzoo.model.predictor import Predictor
 from predzoo.plots import plot_learning_curves
 from predzoo.run_config import RunConfig
 from predzoo.seeding import on_deterministic_kernels, step_generator
+from predzoo.training.priors import fit_training_priors
 from predzoo.training.tensorboard import EventLog, open_event_log
 
 #: the validation metric that picks the best checkpoint (lower is better)
@@ -174,7 +175,10 @@ def train(
     run = data.run
     ckpt = _checkpoint_to_resume(out, run, resume)
 
-    model = build_model(run).to(device)
+    model = build_model(run)
+    if ckpt is None and model.decoder.learns_priors:  # a resumed run's priors come with its weights
+        fit_training_priors(model.decoder, data.train_set, len(data.loader.dataset), run.seed)
+    model = model.to(device)
     optimizer = _optimizer(run, model)
     scheduler = _scheduler(run, optimizer)
     progress = _Progress()

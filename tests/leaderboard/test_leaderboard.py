@@ -12,6 +12,7 @@ import io
 import json
 import os
 import re
+import shutil
 import signal
 import socket
 import subprocess
@@ -27,6 +28,7 @@ from rich.console import Console
 from predzoo.cli import main
 from predzoo.errors import PredzooError
 from predzoo.evaluation.metrics import METRIC_ORDER
+from predzoo.evaluation.per_target import PerTargetValues
 from predzoo.leaderboard import (
     DataSpec,
     RunRecord,
@@ -45,6 +47,7 @@ from predzoo.leaderboard.plan import (
     MAIN_METRICS,
     with_plugin_decoders,
 )
+from predzoo.leaderboard.runner import DONE
 from predzoo.leaderboard.view import LeaderboardView
 from predzoo.leaderboard_rows import LeaderboardRow
 from predzoo.machine import describe
@@ -93,7 +96,7 @@ source = "Table 2"
 metrics = ["minADE_5", "minADE_10", "MissRate_2_5", "MissRate_2_10", "OffRoadRate"]
 rows = [
     { encoder = "suc", decoder = "pgp", label = "E_suc", paper = { minADE_5 = 1.35, minADE_10 = 1.03 } },
-    { encoder = "gat2", decoder = "pgp", label = "+ GAT x 2", paper = { minADE_5 = 1.31 } },
+    { encoder = "gat2", decoder = "pgp", label = "+ GAT x 2", paper = { minADE_5 = 1.31, minADE_10 = 1.02 } },
 ]
 
 [leaderboard.decoder_ablation]
@@ -250,9 +253,14 @@ def test_tiny_leaderboard_writes_tables_equal_to_each_runs_metrics(full):
     cell = suc["metrics"]["minADE_10"]
     suc_m, full_m = run_metrics(out, "suc-pgp"), run_metrics(out, "gat2-pgp")
     assert cell["estimate"] == pytest.approx(suc_m["minADE_10"] - full_m["minADE_10"], abs=1e-5)
-    assert cell["low"] <= cell["estimate"] <= cell["high"] and cell["seeds"] == [1, 1]
-    assert cell["targets"] > 0 and cell["verdict"] is None  # the paper gives gat2's minADE_10 no value here
-    assert suc["metrics"]["minADE_5"]["verdict"] == INCONCLUSIVE  # paper: 1.35 vs 1.31, but one seed
+    # the fixture's test split is one scene: its targets say nothing about another scene, so no interval
+    assert cell["scenes"] == 1 and cell["low"] is None and cell["high"] is None and cell["seeds"] == [1, 1]
+    # the paper's 1.03 vs 1.02 is within its printed rounding: no claim, not judged, not in the family
+    assert cell["targets"] > 0 and cell["verdict"] is None and cell["claim"] is False
+    assert cell["paper"] == pytest.approx(0.01) and "adjusted_low" not in cell
+    claimed = suc["metrics"]["minADE_5"]
+    assert claimed["verdict"] == INCONCLUSIVE and claimed["claim"]  # paper: 1.35 vs 1.31, but one seed
+    assert claimed["family"] == 1 and claimed["adjusted_level"] == pytest.approx(0.95)
     assert "Difference from the full model (gat2 + pgp)" in (out / "leaderboard.md").read_text()
     print(f"tiny leaderboard: {seconds:.1f} s")
 
@@ -400,7 +408,7 @@ def test_findings_holds_contradicted_inconclusive_and_not_measured():
         for _ in range(seeds):
             vals = {k: v + spread + rng.normal(0, noise, 400) for k, v in means.items()}
             out.append({k: float(x.mean()) for k, x in vals.items()})
-            per.append((tokens, vals))
+            per.append(PerTargetValues(tokens, vals))
         return out, per
 
     def judge(spec, plugins=None):
@@ -446,6 +454,34 @@ def test_findings_holds_contradicted_inconclusive_and_not_measured():
     offroad = judge(renamed, {"trav": "traversal_only"})["offroad"]
     assert offroad.status == HOLDS and "gat2+trav" in offroad.detail
     assert offroad.detail.endswith("judged without pgp, lv_only, goals_lv (not measured)")
+
+
+def test_rescore_scores_the_kept_checkpoints_to_the_same_metrics(full, tmp_path, capsys):
+    """--rescore trains nothing: it scores each finished run's best.pt again, and this predzoo on the
+    same data gives back the metrics the sweep wrote, to 1e-6; a run without best.pt is kept as it was."""
+    _, records, out, _ = full
+    copy = tmp_path / "lb"
+    shutil.copytree(out, copy)
+    before = {r.name: dict(r.metrics) for r in records if r.state == DONE}
+    (copy / "runs" / next(r for r in records if r.name == "gat2-lv_only-seed0").folder / "best.pt").unlink()
+    for rec in records:
+        if rec.state == DONE:
+            (copy / "runs" / rec.folder / "metrics.json").write_text("{}")  # a re-score must rewrite it
+    assert main(["leaderboard", "--rescore", "--out", str(copy)]) == 1  # the broken run still failed
+    text = capsys.readouterr().out
+    assert "re-scored 2 run(s)" in text and "gat2-lv_only-seed0: no best.pt" in text
+    runs = {
+        (r := RunRecord.from_json(d)).name: r for d in json.loads((copy / "runs.json").read_text())["runs"]
+    }
+    for name in ("suc-pgp-seed0", "gat2-pgp-seed0"):
+        assert runs[name].metrics.keys() == before[name].keys()
+        for m, v in before[name].items():
+            assert runs[name].metrics[m] == pytest.approx(v, abs=1e-6, nan_ok=True), (name, m)
+    assert (copy / "tables" / "encoder_ablation.md").read_text() == (
+        out / "tables" / "encoder_ablation.md"
+    ).read_text()
+    assert main(["leaderboard", "--rescore", "--merge", str(copy), "--out", str(tmp_path / "m")]) == 1
+    assert "re-score each shard, then --merge" in capsys.readouterr().err
 
 
 @pytest.mark.slow
@@ -585,8 +621,26 @@ def test_the_real_registry_plans_every_table_with_accumulator_metric_keys(env, d
     assert {r.encoder for r in comparison.rows} == {"gat2"}
     assert next(r for r in comparison.rows if r.decoder == "pgp").label == "Traversals + LV"
     combos = [r.combo for r in plan.runs]
-    assert len(combos) == len(set(combos)) == 11  # 7 encoders × pgp + 4 other decoders with gat2
+    # 7 encoders × pgp + 4 other decoders of the paper + MultiPath, CoverNet at three ε, MTR with gat2
+    assert len(combos) == len(set(combos)) == 16
     assert all(r.error is None for r in plan.runs)
+    heads = by_name["heads"]
+    assert heads.caption == "Prediction heads on the gat2 encoder"
+    assert [r.decoder for r in heads.rows] == [
+        "mtp",
+        "multipath",
+        "covernet_eps2",
+        "covernet",
+        "covernet_eps8",
+        "mtr",
+        "pgp",
+    ]
+    assert next(r for r in heads.rows if r.decoder == "covernet").paper == {
+        "minADE_5": 1.96,
+        "minADE_10": 1.48,
+        "MissRate_2_5": 0.67,
+    }
+    assert {"lanes_10", "var_speed_10"} <= set(heads.metrics)
     shards = [plan.shard(i, 3) for i in (1, 2, 3)]
     assert sorted(r.key for s in shards for r in s) == sorted(r.key for r in plan.runs)
     assert [

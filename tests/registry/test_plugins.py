@@ -37,7 +37,9 @@ from predzoo.registry import (
 from predzoo.registry.plugin_manager import PluginWarning
 
 ROOT = Path(__file__).resolve().parents[2]
-BUILTIN_DECODERS = ["goals_lv", "lv_only", "mtp", "pgp", "traversal_only"]
+BUILTIN_DECODERS = ["covernet", "goals_lv", "lv_only", "mtp", "mtr", "multipath", "pgp", "traversal_only"]
+#: the registry's decoder presets: one per plugin, and CoverNet at ε = 2 and 8 m besides its default 4
+DECODER_PRESETS = sorted([*BUILTIN_DECODERS, "covernet_eps2", "covernet_eps8"])
 
 
 @pytest.fixture
@@ -102,7 +104,7 @@ def test_builtins_come_from_predzoos_own_entry_points():
     assert list_decoders() == BUILTIN_DECODERS
     assert list_graph_layers() == ["gat", "gcn", "none"]
     assert list_decoders(include="*_only") == ["lv_only", "traversal_only"]
-    assert list_decoders(exclude=["p*", "m*"]) == ["goals_lv", "lv_only", "traversal_only"]
+    assert list_decoders(exclude=["p*", "m*", "c*"]) == ["goals_lv", "lv_only", "traversal_only"]
     assert isinstance(list_datasets(), list)
     for comp in catalog().components["decoder"].values():
         assert comp.plugin.builtin and comp.plugin.distribution == "predzoo"
@@ -113,7 +115,8 @@ def test_get_decoder_builds_with_checked_options():
     dec = get_decoder("pgp", train_samples=64)
     assert dec.config.train_samples == 64 and get_decoder_cls("pgp").Config().eval_samples == 1000
     with pytest.raises(
-        PluginError, match=r"unknown decoder 'pgpp' \(registered decoders: goals_lv, .*did you mean 'pgp'"
+        PluginError,
+        match=r"unknown decoder 'pgpp' \(registered decoders: covernet, goals_lv, .*did you mean 'pgp'",
     ):
         get_decoder("pgpp")
     with pytest.raises(PluginError, match=r"unknown key 'train_sample'.*did you mean 'train_samples'"):
@@ -281,7 +284,9 @@ def test_a_hook_returning_a_non_decoder_is_named(site):
 def test_registry_toml_presets_and_tables():
     presets = load_presets(ROOT / "registry.toml")
     assert list(presets.encoders) == ["suc", "suc_prox", "suc_prox_attn", "gcn1", "gcn2", "gat1", "gat2"]
-    assert sorted(presets.decoders) == BUILTIN_DECODERS
+    assert sorted(presets.decoders) == DECODER_PRESETS
+    assert presets.decoder("covernet_eps2").plugin == "covernet"
+    assert presets.decoder("covernet_eps2").options["epsilon"] == 2.0
     gat2 = presets.encoder("gat2").config
     assert (gat2.proximal_edges, gat2.agent_attention, gat2.graph_layer, gat2.num_layers) == (
         True,
@@ -297,6 +302,7 @@ def test_registry_toml_presets_and_tables():
         "decoder_ablation",
         "lateral_diversity",
         "longitudinal_diversity",
+        "heads",
     }
     assert [r.encoder for r in tables["encoder_ablation"].rows] == list(presets.encoders)
     assert [r.decoder for r in tables["decoder_ablation"].rows] == [
@@ -390,7 +396,7 @@ def test_plugins_command_table_json_and_params(capsys, monkeypatch):
     rows = {(r["kind"], r["name"]): r for r in data["components"]}
     assert rows[("decoder", "pgp")]["distribution"] == "predzoo" and rows[("graph_layer", "gat")]["builtin"]
     params = data["parameters"]
-    assert set(params) == set(load_presets().encoders) and set(params["gat2"]) == set(BUILTIN_DECODERS)
+    assert set(params) == set(load_presets().encoders) and set(params["gat2"]) == set(DECODER_PRESETS)
     assert params["gat2"]["pgp"] > params["suc"]["pgp"] > 0
     assert main(["plugins", "--requirements"]) == 0
 
