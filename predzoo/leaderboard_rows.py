@@ -24,6 +24,10 @@ class LeaderboardRow:
     label: str | None = None
     #: the paper's reported values for this row, by metric name, for side-by-side reports.
     paper: dict[str, float] = field(default_factory=dict)
+    #: decoder presets to choose between on the model-selection split (``decoder`` among them): every one
+    #: is trained, and the row shows the one with the lowest validation metric (a hyper-parameter such as
+    #: CoverNet's ε, chosen without looking at the test split).
+    choose: tuple[str, ...] = ()
 
     @property
     def title(self) -> str:

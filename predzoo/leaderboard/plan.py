@@ -143,10 +143,17 @@ class Row:
     decoder: str
     #: the paper's value by metric key.
     paper: dict[str, float] = field(default_factory=dict)
+    #: decoder presets chosen between on the model-selection split (see ``LeaderboardRow.choose``).
+    choose: tuple[str, ...] = ()
 
     @property
     def combo(self) -> tuple[str, str]:
         return self.encoder, self.decoder
+
+    @property
+    def candidates(self) -> tuple[tuple[str, str], ...]:
+        """Every combination this row trains: its own, or each one it chooses between."""
+        return tuple((self.encoder, d) for d in self.choose) or (self.combo,)
 
 
 @dataclass(frozen=True)
@@ -209,7 +216,7 @@ class Plan:
                 t["name"],
                 t["caption"],
                 tuple(t["metrics"]),
-                tuple(Row(**r) for r in t["rows"]),
+                tuple(Row(**{**r, "choose": tuple(r.get("choose", ()))}) for r in t["rows"]),
                 t.get("source"),
                 t.get("baseline", False),
             )
@@ -273,7 +280,7 @@ def slurm_shard(env: Mapping[str, str]) -> tuple[int, int]:
 
 def _table(t: LeaderboardTable) -> Table:
     metrics = tuple(t.metrics) or MAIN_METRICS
-    rows = tuple(Row(r.title, r.encoder, r.decoder, dict(r.paper)) for r in t.rows)
+    rows = tuple(Row(r.title, r.encoder, r.decoder, dict(r.paper), tuple(r.choose)) for r in t.rows)
     return Table(t.name, t.caption, metrics, rows, t.source)
 
 
@@ -487,10 +494,11 @@ def build_plan(
     runs: dict[tuple[str, str, int], Run] = {}
     for table in chosen:
         for row in table.rows:
-            for k in range(seeds):
-                ident = (row.encoder, row.decoder, first_seed + k)
-                if ident not in runs:
-                    runs[ident] = resolve_run(presets, data, *ident, fields)
+            for encoder, decoder in row.candidates:
+                for k in range(seeds):
+                    ident = (encoder, decoder, first_seed + k)
+                    if ident not in runs:
+                        runs[ident] = resolve_run(presets, data, *ident, fields)
     return Plan(
         tables=tuple(chosen),
         runs=tuple(runs.values()),

@@ -172,10 +172,49 @@ def baseline_metrics(plan: Plan, records: Sequence[RunRecord]) -> dict[str, floa
     return None
 
 
+@dataclass(frozen=True)
+class Choice:
+    """A row that chooses its decoder on the model-selection split: what it chose, and from what."""
+
+    row: Row
+    chosen: str
+    #: each candidate's mean over finished seeds of its best validation metric (None: none finished)
+    scores: dict[str, float | None]
+
+    def text(self) -> str:
+        parts = ", ".join(
+            f"{d} {v:.{DIGITS}f}" if v is not None else f"{d} –" for d, v in self.scores.items()
+        )
+        return (
+            f"{self.row.label}: `{self.chosen}`, the lowest mean best validation {SELECT_METRIC} on the "
+            f"model-selection split of {parts} (the test split plays no part in the choice)"
+        )
+
+
+def choose_decoder(plan: Plan, row: Row, records: Sequence[RunRecord]) -> Choice:
+    """The candidate of a ``choose`` row whose finished seeds have the lowest mean best validation metric
+    (each run's best epoch on the model-selection split, from its ``log.jsonl``)."""
+    recs = by_key(records)
+    scores: dict[str, float | None] = {}
+    for encoder, decoder in row.candidates:
+        best = []
+        for run in plan.runs_of((encoder, decoder)):
+            rec = recs.get(run.key)
+            if rec is not None and rec.state == DONE and rec.run_dir:
+                conv = read_convergence(rec.run_dir)
+                if conv is not None and math.isfinite(conv.best):
+                    best.append(conv.best)
+        scores[decoder] = sum(best) / len(best) if best else None
+    finished = {d: v for d, v in scores.items() if v is not None}
+    return Choice(row, min(finished, key=finished.__getitem__) if finished else row.decoder, scores)
+
+
 def table_results(plan: Plan, table: Table, records: Sequence[RunRecord]) -> list[RowResult]:
     recs = by_key(records)
     rows = []
     for row in table.rows:
+        if row.choose:
+            row = dataclasses.replace(row, decoder=choose_decoder(plan, row, records).chosen)
         mine = [recs[r.key] for r in plan.runs_of(row.combo) if r.key in recs]
         done = [r for r in mine if r.state == DONE and r.metrics]
         per = [load_per_target(Path(r.run_dir) / PER_TARGET) if r.run_dir else None for r in done]
@@ -417,7 +456,8 @@ def write_report(
         comps = comparisons(table, rows, results, targets)
         if comps:
             all_comparisons[table.name] = comps
-        sections.append(_table_section(table, rows, comps, out, plots, written))
+        choices = [choose_decoder(plan, r, records).text() for r in table.rows if r.choose]
+        sections.append(_table_section(table, rows, comps, out, plots, written, choices))
     write_json(out / "comparisons.json", {"full_model": list(FULL_MODEL), "tables": all_comparisons})
     written["comparisons.json"] = out / "comparisons.json"
 
@@ -460,9 +500,12 @@ def _table_section(
     out: Path,
     plots: bool,
     written: dict[str, Path],
+    choices: Sequence[str] = (),
 ) -> str:
     """Write one table's Markdown and CSV files (and its charts); returns its section of the report."""
     md, text = markdown_table(table, rows), csv_table(table, rows)
+    if choices:
+        md += "\n\nChosen on the model-selection split: " + "; ".join(choices) + "."
     (out / "tables" / f"{table.name}.md").write_text(f"### {table.title}\n\n{md}\n")
     (out / "tables" / f"{table.name}.csv").write_text(text)
     written[f"{table.name}.md"] = out / "tables" / f"{table.name}.md"

@@ -207,7 +207,7 @@ def load_presets(path: str | Path | None = None, *, check_plugins: bool = True) 
         for i, raw_row in enumerate(raw_rows):
             rw = f"{where}.rows[{i}]"
             row = chk.table(raw_row, rw)
-            chk.only(row, {"encoder", "decoder", "label", "paper"}, rw)
+            chk.only(row, {"encoder", "decoder", "label", "paper", "choose"}, rw)
             for key in ("encoder", "decoder"):
                 if key not in row:
                     raise chk.fail(rw, f"missing key '{key}'")
@@ -227,7 +227,15 @@ def load_presets(path: str | Path | None = None, *, check_plugins: bool = True) 
                     raise chk.fail(f"{rw}.paper.{metric}", f"expected float, got {type(value).__name__}")
             label = chk.string(row["label"], f"{rw}.label") if "label" in row else None
             paper_values = {k: float(v) for k, v in paper.items()}
-            rows.append(LeaderboardRow(name, encoder, decoder, label, paper_values))
+            choose = tuple(chk.strings(row.get("choose", []), f"{rw}.choose"))
+            for other in choose:
+                if other not in decoders:
+                    raise chk.fail(
+                        f"{rw}.choose", f"unknown decoder preset '{other}'{did_you_mean(other, decoders)}"
+                    )
+            if choose and decoder not in choose:
+                raise chk.fail(f"{rw}.choose", f"must include the row's decoder '{decoder}'")
+            rows.append(LeaderboardRow(name, encoder, decoder, label, paper_values, choose))
         tables[name] = LeaderboardTable(
             name=name,
             caption=chk.string(table.get("caption", name), f"{where}.caption"),

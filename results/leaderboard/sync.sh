@@ -4,11 +4,12 @@
 # and `predzoo leaderboard --rescore` can score them again. With --unfinished, the runs still training
 # also keep best.pt and last.pt, so the next sitting continues them where they were (for the last copy
 # of a sitting, once the sweep is stopped).
-#   bash results/leaderboard/sync.sh /work/lb-converged [--unfinished]
+# DEST (default: this folder) is where the copy goes, for a sweep in progress beside a finished one.
+#   bash results/leaderboard/sync.sh /work/lb-converged [--unfinished] [DEST]
 set -euo pipefail
-src=${1:?usage: sync.sh LEADERBOARD_OUT [--unfinished]}
+src=${1:?usage: sync.sh LEADERBOARD_OUT [--unfinished|--finished] [DEST]}
 unfinished=${2:-}
-dst=$(cd "$(dirname "$0")" && pwd)
+if [ -n "${3:-}" ]; then mkdir -p "$3"; dst=$(cd "$3" && pwd); else dst=$(cd "$(dirname "$0")" && pwd); fi
 cd "$src"
 cp runs.json registry.toml "$dst"/
 for run in runs/*/; do

@@ -456,6 +456,37 @@ def test_findings_holds_contradicted_inconclusive_and_not_measured():
     assert offroad.detail.endswith("judged without pgp, lv_only, goals_lv (not measured)")
 
 
+def test_a_choose_row_shows_the_candidate_with_the_best_validation_metric(full, data, registry, tmp_path):
+    """A row with ``choose`` trains every candidate and shows the one with the lowest best validation
+    minADE_10 (the model-selection split's, from log.jsonl), never looking at the test split."""
+    _, records, out, _ = full
+    text = registry.read_text() + (
+        '\n[leaderboard.chosen]\ncaption = "Chosen"\nmetrics = ["minADE_10"]\n'
+        'rows = [{ encoder = "gat2", decoder = "pgp", label = "best of two", choose = ["lv_only", "pgp"] }]\n'
+    )
+    (tmp_path / "registry.toml").write_text(text)
+    plan = build_plan(
+        data, tables=["chosen"], budget="tiny", overrides=TINY, registry=tmp_path / "registry.toml"
+    )
+    assert {r.combo for r in plan.runs} == {("gat2", "lv_only"), ("gat2", "pgp")}
+    best = {}
+    for name in ("gat2-lv_only-seed0", "gat2-pgp-seed0"):
+        log = (out / "runs" / next(r for r in records if r.name == name).folder / "log.jsonl").read_text()
+        best[name.split("-")[1]] = min(json.loads(line)["val_minADE_10"] for line in log.splitlines())
+    chosen = min(best, key=best.__getitem__)
+    write_report(plan, records, tmp_path / "lb", plots=False)
+    (row,) = md_rows(tmp_path / "lb" / "tables" / "chosen.md")
+    assert row["Decoder"] == chosen
+    assert (
+        f"best of two: `{chosen}`, the lowest mean best validation minADE_10"
+        in (tmp_path / "lb" / "leaderboard.md").read_text()
+    )
+    bad = text.replace('choose = ["lv_only", "pgp"]', 'choose = ["lv_only"]')
+    (tmp_path / "registry.toml").write_text(bad)
+    with pytest.raises(PredzooError, match="must include the row's decoder 'pgp'"):
+        build_plan(data, tables=["chosen"], budget="tiny", registry=tmp_path / "registry.toml")
+
+
 def test_rescore_scores_the_kept_checkpoints_to_the_same_metrics(full, tmp_path, capsys):
     """--rescore trains nothing: it scores each finished run's best.pt again, and this predzoo on the
     same data gives back the metrics the sweep wrote, to 1e-6; a run without best.pt is kept as it was."""
@@ -626,15 +657,10 @@ def test_the_real_registry_plans_every_table_with_accumulator_metric_keys(env, d
     assert all(r.error is None for r in plan.runs)
     heads = by_name["heads"]
     assert heads.caption == "Prediction heads on the gat2 encoder"
-    assert [r.decoder for r in heads.rows] == [
-        "mtp",
-        "multipath",
-        "covernet_eps2",
-        "covernet",
-        "covernet_eps8",
-        "mtr",
-        "pgp",
-    ]
+    assert [r.decoder for r in heads.rows] == ["mtp", "multipath", "covernet", "mtr", "pgp"]
+    covernet = next(r for r in heads.rows if r.decoder == "covernet")
+    assert covernet.choose == ("covernet_eps2", "covernet", "covernet_eps8")
+    assert {("gat2", d) for d in covernet.choose} <= set(combos)  # every candidate is trained
     assert next(r for r in heads.rows if r.decoder == "covernet").paper == {
         "minADE_5": 1.96,
         "minADE_10": 1.48,

@@ -78,9 +78,9 @@ def test_each_decoder_overfits_a_small_batch(decoder):
         opt.zero_grad()
         loss.backward()
         opt.step()
-        if float(loss) < 0.5 * first:
+        if float(loss.detach()) < 0.5 * first:
             break
-    assert float(loss) < 0.5 * first, f"{decoder}: {first:.3f} -> {float(loss):.3f}"
+    assert float(loss.detach()) < 0.5 * first, f"{decoder}: {first:.3f} -> {float(loss.detach()):.3f}"
 
 
 def test_same_seed_same_prediction_other_seed_other_samples(batch):

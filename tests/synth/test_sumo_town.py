@@ -156,7 +156,7 @@ def test_seeded_and_replaced(tmp_path: Path) -> None:
 
 
 def test_unknown_preset(tmp_path: Path) -> None:
-    with pytest.raises(ValueError, match=r"known: full, quick, tiny"):
+    with pytest.raises(ValueError, match=r"known: full, leaderboard, quick, tiny"):
         synthesize(tmp_path / "x", "huge")
 
 
