@@ -307,8 +307,11 @@ def _rescore_command(args: argparse.Namespace) -> int:
     written = write_report(
         done.plan, done.records, args.out, done.shards, commands=_commands(args), machines=[]
     )
+    for name, error in done.failed.items():
+        console.print(f"[bold red]re-scoring failed[/] {name}: {error}", soft_wrap=True, highlight=False)
     console.print(f"re-scored {len(done.rescored)} run(s) from their best.pt", highlight=False)
-    return _summary(args.out, done.records, written)
+    status = _summary(args.out, done.records, written)
+    return 1 if done.failed else status
 
 
 def _plan(args: argparse.Namespace) -> tuple[Plan, tuple[int, int]]:

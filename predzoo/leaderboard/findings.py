@@ -7,8 +7,8 @@ paper's side of zero, **contradicted** when it lies on the other side, **inconcl
 zero (or a row has fewer than :data:`~predzoo.leaderboard.stats.MIN_SEEDS` seeds), **not measured** when
 a run it needs is missing or failed. A claim made of several comparisons (every traversal-conditioned
 decoder below every other; two encoder steps) is one family: its intervals are Holm-adjusted
-(:func:`~predzoo.leaderboard.stats.holm`, family-wise 95 %), and it holds when all of them hold and is
-contradicted when any is.
+(:func:`~predzoo.leaderboard.stats.holm`: each excludes zero exactly when Holm rejects at family-wise
+5 %), and it holds when all of them hold and is contradicted when any is.
 
 Decoders are recognised by their plugin (``pgp``, ``traversal_only``, ``lv_only``, ...) with the
 :data:`~predzoo.leaderboard.plan.COMPARISON_ENCODER`; the encoder ablation by the preset names of
@@ -132,7 +132,7 @@ class _Numbers:
         combos = dict.fromkeys(c for pair in pairs for c in pair)
         values = {_label(c): m for c in combos if (m := self.mean(c, metric)) is not None}
         side = "<" if expected < 0 else ">"
-        family = "family-wise 95 % interval" if len(pairs) > 1 else "95 % interval"
+        family = "Holm-adjusted interval" if len(pairs) > 1 else "95 % interval"
         detail = f"{metric}, claim A {side} B, {family} of A − B: " + "; ".join(parts)
         return Finding(fid, claim, combine(verdicts), detail, values, intervals, raws, effects)
 

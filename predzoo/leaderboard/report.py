@@ -60,6 +60,7 @@ from predzoo.leaderboard.stats import (
     PerTarget,
     adjusted_p_values,
     align_per_target,
+    decidable,
     holm,
     paper_claim,
     row_interval,
@@ -368,7 +369,7 @@ def comparisons(
             adjusted_high=high,
             adjusted_level=adj.level,
             p_adjusted=p_adj,
-            family=len(claimed),
+            family=sum(decidable(d) for _, d, _ in claimed),
             raw_verdict=verdict(raw, expected),
             verdict=verdict(adj, expected),
         )
@@ -521,9 +522,10 @@ def _table_section(
             f"\nDifference from the full model ({full}), row − full: mean and interval over seeds and "
             "paired test targets clustered by scene. ✓ / ✗ / ?: the paper's sign of the difference (in "
             "brackets) holds / is contradicted / is inconclusive here (inconclusive whenever a row has "
-            f"fewer than {MIN_SEEDS} seeds); these {family} claimed cells are one family, their intervals "
-            "Holm-adjusted (family-wise 95 %; each cell's own level in comparisons.json, beside its "
-            f"unadjusted interval). · (bracketed): the paper's difference is within its printed rounding "
+            f"fewer than {MIN_SEEDS} seeds); the {family} claimed cells that can be decided are one Holm "
+            "family, their intervals adjusted (each excludes zero exactly when Holm rejects at family-wise "
+            "5 %; each cell's level in comparisons.json, beside its unadjusted interval). · (bracketed): "
+            f"the paper's difference is within one unit of its last printed digit "
             f"(±{PAPER_ROUNDING:.2f}), so no claim: the unadjusted 95 % interval is shown and not judged.\n\n"
             f"{comparison_markdown(table, comps)}\n"
         )
@@ -565,7 +567,7 @@ def _difference_plot(
         },
         table.metrics,
         out / "plots" / f"{table.name}-vs-full.png",
-        title=f"{table.title}: row − {full} (95 % intervals; x: the paper's difference)",
+        title=f"{table.title}: row − {full} (unadjusted 95 % intervals; x: the paper's difference)",
     )
     written[f"{table.name}-vs-full.png"] = png
     return f"\n![difference from the full model](plots/{table.name}-vs-full.png)\n"
@@ -740,13 +742,19 @@ rows' seed-averaged values, target by target, so the spread between easy and har
 Targets of one scene share its traffic and map, and one agent is a target at many times, so the test term
 is cluster-robust over scenes: G/(G−1) · Σ_g (Σ_(t in scene g) (d_t − d̄))² / N² for N targets in G
 scenes, with G − 1 degrees of freedom; its ratio to the i.i.d. term var(d)/N is the *design effect*. The
-interval is Student-t with the Welch–Satterthwaite degrees of freedom of the sum. A verdict needs
-{MIN_SEEDS} seeds a row. The paper prints two decimals without intervals, so a paper difference within
-±{PAPER_ROUNDING:.2f} is no claim and is not judged. Families: each table's claimed cells, and each
-finding's comparisons, are Holm–Bonferroni families (family-wise 95 %): sorted by p-value, the i-th of m
-is decided at 5 % / (m − i + 1) while every earlier one was; each adjusted interval is that step's
-interval. `comparisons.json` holds, per cell, the unadjusted interval, p-value, design effect, scenes,
-and the adjusted interval, level, p-value and verdict; `findings.json` the same per finding."""
+interval is Student-t with the Welch–Satterthwaite degrees of freedom of the sum. With few scenes of
+unequal size this (CR1) interval covers less than 95 % (about 87 % with 12 scenes of 20 to 925 targets in
+simulation; about 95 % with 120). A verdict needs {MIN_SEEDS} seeds a row. The paper prints two decimals
+from one run without an interval, so a paper difference of at most {PAPER_ROUNDING:.2f} (one unit of its
+last digit, which may stand for almost no difference) is not taken as a claim and is not judged.
+Families: each table's claimed cells, and each finding's comparisons, are Holm–Bonferroni families:
+sorted by p-value, the i-th of m is rejected at 5 % / (m − i + 1) while every earlier one was, which keeps
+the chance of rejecting any true "no difference" in the family at 5 %. Each adjusted interval is its
+step's interval, so it excludes zero exactly when Holm rejects (these are not simultaneous intervals);
+comparisons with a one-seed row are outside the family and keep their unadjusted interval.
+`comparisons.json` holds, per cell, the unadjusted interval, p-value, design effect and scenes, and the
+adjusted interval, level, p-value and verdict; `findings.json` holds each finding's adjusted and
+unadjusted intervals and design effects."""
 
 
 def intervals_section(found: Sequence[Finding]) -> list[str]:
@@ -763,7 +771,8 @@ def intervals_section(found: Sequence[Finding]) -> list[str]:
         ]
     else:
         lines += [
-            "These runs' per-target files do not know their scenes: targets counted as independent.",
+            "No design effect to show: no finding was measured, the per-target files record no scenes, or "
+            "the test split is one scene.",
             "",
         ]
     return lines

@@ -32,6 +32,8 @@ class Rescored:
     rescored: list[str] = field(default_factory=list)
     #: finished runs without a kept ``best.pt`` (their metrics are left as they were)
     without_checkpoint: list[str] = field(default_factory=list)
+    #: runs whose scoring failed, with the error (the others are still re-scored and reported)
+    failed: dict[str, str] = field(default_factory=dict)
 
 
 def rescore(
@@ -74,7 +76,16 @@ def rescore(
             continue
         if on_run is not None:
             on_run(rec, i, len(done))
-        score_run(run_dir, caches["test"], source, device=device)
+        try:
+            score_run(run_dir, caches["test"], source, device=device)
+        except (
+            PredzooError,
+            OSError,
+            RuntimeError,
+            ValueError,
+        ) as exc:  # one bad checkpoint stops only itself
+            result.failed[rec.name] = f"{type(exc).__name__}: {exc}"
+            continue
         data = read_json(run_dir / METRICS) or {}
         rec.metrics, rec.constant_velocity = data.get("metrics"), data.get("constant_velocity")
         result.rescored.append(rec.name)

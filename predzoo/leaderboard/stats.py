@@ -23,14 +23,23 @@ survives both:
   seeds' spread and the scene-clustered variance of its seed-averaged per-target values.
 - A **verdict** on a claim "A < B" (or ">"): *holds* when the interval lies on the claim's side of zero,
   *contradicted* when it lies on the other side, *inconclusive* when it contains zero, and also when a
-  row has a single seed (see :data:`MIN_SEEDS`). The paper prints its values with two decimals and no
-  interval, so a paper difference of at most :data:`PAPER_ROUNDING` is no claim at all and is not judged
+  row has a single seed (see :data:`MIN_SEEDS`). The paper prints its values with two decimals, from one
+  training run and without an interval: a difference of one unit in the last printed digit (which may
+  stand for a true difference of almost nothing: 1.0249 and 1.0251 print as 1.02 and 1.03) is too small
+  to count as the paper's claim, so a paper difference of at most :data:`PAPER_ROUNDING` is not judged
   (:func:`paper_claim`).
 - **Families.** A table's claimed cells, and a finding's comparisons, are each one family:
-  :func:`holm` applies Holm's step-down to their two-sided p-values, so the chance of any false verdict
-  in a family stays at 5 %. The i-th smallest p-value of m is tested at 5 % / (m − i + 1) until one
-  fails; each comparison's adjusted interval is its t-interval at the level of its step (the failed step's
-  level for every one from there on), so an adjusted interval excludes zero exactly when Holm decides it.
+  :func:`holm` applies Holm's step-down to their two-sided p-values, which keeps the chance of rejecting
+  any true "no difference" in a family at 5 %. The i-th smallest p-value of m is tested at
+  5 % / (m − i + 1) until one fails; each comparison's adjusted interval is its t-interval at the level
+  of its step (the failed step's level for every one from there on), so an adjusted interval excludes
+  zero exactly when Holm rejects. These per-step intervals are not simultaneous intervals. Comparisons
+  that cannot be decided (a row with fewer than :data:`MIN_SEEDS` seeds) are left out of the family and
+  keep their unadjusted interval.
+- **Few scenes.** The sandwich variance is the small-sample-corrected CR1 one, which covers about 95 %
+  with many scenes (120, the ``leaderboard`` preset's test split, in simulation) but less with few scenes
+  of unequal size (about 87 % with 12 scenes of 20 to 925 targets, as SUMO-town ``quick``'s): verdicts on
+  few scenes claim more than they should, which is why the leaderboard tests on many.
 
 The seed-by-target part of the noise is in both the seed term and the test term, so where it dominates
 the interval errs wide; where training noise dominates, with 2 seeds, coverage is Welch's, a little under
@@ -54,7 +63,8 @@ HOLDS, CONTRADICTED, INCONCLUSIVE = "holds", "contradicted", "inconclusive"
 LEVEL = 0.95
 #: seeds a row needs on each side before a comparison may decide anything
 MIN_SEEDS = 2
-#: the paper prints two decimals: a difference of two printed values up to this size has no known sign
+#: the paper prints two decimals from one run without an interval: a difference of two printed values up
+#: to this size (one unit of the last digit) is too small to be taken as the paper's claim
 PAPER_ROUNDING = 0.01
 
 
@@ -131,8 +141,9 @@ class Difference:
 def clustered_variance(d: np.ndarray, clusters: np.ndarray | None) -> tuple[float, float, float]:
     """(variance of mean(d), its degrees of freedom, design effect) over targets grouped by ``clusters``.
 
-    The sandwich estimator G/(G−1) · Σ_g (Σ_{t∈g} (d_t − d̄))² / N²; without clusters (or with one
-    target a cluster) it is var(d, ddof=1) / N and the design effect 1.
+    The sandwich estimator G/(G−1) · Σ_g (Σ_{t∈g} (d_t − d̄))² / N²; with one target a cluster it is
+    var(d, ddof=1) / N (design effect 1); without clusters it is that, with the design effect NaN
+    (unknown).
     """
     n = d.size
     iid = float(d.var(ddof=1)) / n
@@ -222,43 +233,50 @@ def verdict(diff: Difference, expected: int) -> str:
 
 
 def paper_claim(paper_difference: float | None) -> int:
-    """The sign the paper claims for a difference (±1), or 0 for none: no value, or one within the
-    paper's printed rounding (:data:`PAPER_ROUNDING`), whose sign the paper does not establish."""
+    """The sign the paper claims for a difference (±1), or 0 for none: no value, or one of at most
+    :data:`PAPER_ROUNDING`, one unit of the paper's last printed digit (see the module docstring)."""
     if paper_difference is None or abs(paper_difference) <= PAPER_ROUNDING + 1e-9:
         return 0
     return 1 if paper_difference > 0 else -1
 
 
+def decidable(diff: Difference) -> bool:
+    """Whether a comparison can decide anything: both rows have :data:`MIN_SEEDS` seeds or more."""
+    return min(diff.seeds) >= MIN_SEEDS
+
+
 def holm(diffs: Sequence[Difference], level: float = LEVEL) -> list[Difference]:
     """Holm's step-down over one family: each difference with its interval at the level of its step.
 
-    The p-values sorted ascending, p_(i) (i = 1…m) is tested at (1 − level) / (m − i + 1) while every
-    earlier one passed; from the first failure on, every remaining comparison keeps that failed step's
-    level, so its interval contains zero. A comparison with a row of fewer than :data:`MIN_SEEDS` seeds
-    counts in the family (it is one of the claims) but is never decided. Order is that of ``diffs``.
+    The family is the decidable comparisons (:func:`decidable`); the others keep their unadjusted
+    interval and are never decided. Their p-values sorted ascending, p_(i) (i = 1…m) is tested at
+    (1 − level) / (m − i + 1) while every earlier one passed; from the first failure on, every remaining
+    comparison keeps that failed step's level, so its interval contains zero. Order is that of ``diffs``.
     """
-    m = len(diffs)
     alpha = 1.0 - level
-    p = [d.p_value() if min(d.seeds) >= MIN_SEEDS else 1.0 for d in diffs]
-    order = sorted(range(m), key=lambda i: (p[i], i))
-    out: list[Difference | None] = [None] * m
+    family = [i for i, d in enumerate(diffs) if decidable(d)]
+    m = len(family)
+    order = sorted(family, key=lambda i: (diffs[i].p_value(), i))
+    out = list(diffs)
     stopped: float | None = None
     for step, i in enumerate(order):
         step_level = 1.0 - alpha / (m - step)
-        if stopped is None and p[i] > alpha / (m - step):
+        if stopped is None and diffs[i].p_value() > alpha / (m - step):
             stopped = step_level
         out[i] = diffs[i].at_level(stopped if stopped is not None else step_level)
-    return [d for d in out if d is not None]
+    return out
 
 
-def adjusted_p_values(diffs: Sequence[Difference]) -> list[float]:
-    """Holm-adjusted p-values (max over earlier steps of min(1, (m − i + 1) p_(i))), in ``diffs``' order."""
-    m = len(diffs)
-    p = [d.p_value() if min(d.seeds) >= MIN_SEEDS else 1.0 for d in diffs]
-    order = sorted(range(m), key=lambda i: (p[i], i))
-    adjusted, running = [1.0] * m, 0.0
+def adjusted_p_values(diffs: Sequence[Difference]) -> list[float | None]:
+    """Holm-adjusted p-values (max over earlier steps of min(1, (m − i + 1) p_(i))), in ``diffs``' order;
+    None for a comparison outside the family (not :func:`decidable`)."""
+    family = [i for i, d in enumerate(diffs) if decidable(d)]
+    m = len(family)
+    order = sorted(family, key=lambda i: (diffs[i].p_value(), i))
+    adjusted: list[float | None] = [None] * len(diffs)
+    running = 0.0
     for step, i in enumerate(order):
-        running = max(running, min(1.0, (m - step) * p[i]))
+        running = max(running, min(1.0, (m - step) * diffs[i].p_value()))
         adjusted[i] = running
     return adjusted
 
@@ -279,6 +297,23 @@ class Aligned(NamedTuple):
 
     matrices: list[np.ndarray]
     clusters: np.ndarray | None
+
+
+def _scenes_of(files: Sequence[PerTargetValues], order: Sequence[str]) -> np.ndarray | None:
+    """The scene of each token of ``order``: a token's scene is the dataset's, not the run's, so any file
+    that records it will do (None when none does); files that disagree on one are an error."""
+    known: dict[str, str] = {}
+    for f in files:
+        if f.scenes is None:
+            continue
+        for token, scene in zip(f.tokens.tolist(), f.scenes.tolist(), strict=True):
+            if known.setdefault(token, scene) != scene:
+                raise ValueError(
+                    f"per-target files disagree on the scene of {token!r}: {known[token]!r}, {scene!r}"
+                )
+    if not known or any(t not in known for t in order):
+        return None
+    return np.asarray([known[t] for t in order])
 
 
 def align_per_target(
@@ -305,10 +340,5 @@ def align_per_target(
                     where = {t: i for i, t in enumerate(p.tokens.tolist())}
                     rows.append(np.asarray(p.values[metric], np.float64)[[where[t] for t in order]])
                 out.append(np.stack(rows))
-            scenes = None
-            if all(p.scenes is not None for p in files):
-                first = files[0]
-                where = {t: i for i, t in enumerate(first.tokens.tolist())}
-                scenes = np.asarray(first.scenes)[[where[t] for t in order]]
-            return Aligned(out, scenes)
+            return Aligned(out, _scenes_of(files, order))
     return Aligned([np.asarray(m, np.float64).reshape(-1, 1) for m in means], None)

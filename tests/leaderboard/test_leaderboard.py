@@ -260,7 +260,9 @@ def test_tiny_leaderboard_writes_tables_equal_to_each_runs_metrics(full):
     assert cell["paper"] == pytest.approx(0.01) and "adjusted_low" not in cell
     claimed = suc["metrics"]["minADE_5"]
     assert claimed["verdict"] == INCONCLUSIVE and claimed["claim"]  # paper: 1.35 vs 1.31, but one seed
-    assert claimed["family"] == 1 and claimed["adjusted_level"] == pytest.approx(0.95)
+    # one seed a row: outside the Holm family (nothing to decide), its interval left unadjusted
+    assert claimed["family"] == 0 and claimed["adjusted_level"] == pytest.approx(0.95)
+    assert claimed["p_adjusted"] is None
     assert "Difference from the full model (gat2 + pgp)" in (out / "leaderboard.md").read_text()
     print(f"tiny leaderboard: {seconds:.1f} s")
 
@@ -513,6 +515,13 @@ def test_rescore_scores_the_kept_checkpoints_to_the_same_metrics(full, tmp_path,
     ).read_text()
     assert main(["leaderboard", "--rescore", "--merge", str(copy), "--out", str(tmp_path / "m")]) == 1
     assert "re-score each shard, then --merge" in capsys.readouterr().err
+    # a damaged checkpoint fails its own re-score, in one line; the others are re-scored and reported
+    (copy / "runs" / next(r for r in records if r.name == "gat2-pgp-seed0").folder / "best.pt").write_bytes(
+        b"x"
+    )
+    assert main(["leaderboard", "--rescore", "--out", str(copy)]) == 1
+    text = capsys.readouterr().out
+    assert "re-scoring failed gat2-pgp-seed0: CheckpointError" in text and "re-scored 1 run(s)" in text
 
 
 @pytest.mark.slow

@@ -231,7 +231,7 @@ def known(p: float, seeds: int = 3) -> Difference:
 
 def test_holm_by_hand():
     """p = .01, .04, .03, .005 (m = 4): .005 ≤ .05/4 and .01 ≤ .05/3 are decided, .03 > .05/2 stops it,
-    so .04 is not decided either; adjusted p = .02, .06, .06, .02."""
+    so .04 is not decided either; adjusted p = .03, .06, .06, .02."""
     diffs = [known(0.01), known(0.04), known(0.03), known(0.005)]
     assert [d.p_value() for d in diffs] == pytest.approx([0.01, 0.04, 0.03, 0.005], rel=1e-6)
     adjusted = holm(diffs)
@@ -247,9 +247,37 @@ def test_holm_by_hand():
     assert (alone.low, alone.high, alone.level) == pytest.approx(
         (diffs[1].low, diffs[1].high, 0.95), abs=1e-3
     )
-    # a one-seed comparison is in the family (m counts it) but never decided
+    # a one-seed comparison cannot be decided: it stays outside the family, unadjusted, and m counts only
+    # the others (so a decidable 0.02 alone is tested at 5 %)
     mixed = holm([known(1e-9, seeds=1), known(0.02)])
-    assert verdict(mixed[0], +1) == INCONCLUSIVE and mixed[1].level == pytest.approx(1 - 0.05 / 2)
+    assert mixed[0] == known(1e-9, seeds=1) and verdict(mixed[0], +1) == INCONCLUSIVE
+    assert mixed[1].level == pytest.approx(0.95) and verdict(mixed[1], +1) == HOLDS
+    assert adjusted_p_values([known(1e-9, seeds=1), known(0.02)]) == [None, pytest.approx(0.02)]
+
+
+def test_welch_satterthwaite_degrees_of_freedom_by_hand():
+    """Seed means only (one column): two rows of two seeds, variances 0.5 and 2 of the seed means, give
+    var = 0.5/2 + 2/2 = 1.25 and df = 1.25² / (0.25² + 1²) = 1.4706; the half-width is t(df) · √var."""
+    a, b = np.array([[0.0], [1.0]]), np.array([[0.0], [2.0]])
+    d = paired_interval(a, b)
+    assert d.df == pytest.approx(1.25**2 / (0.25**2 + 1.0), rel=1e-12)
+    assert (d.high - d.low) / 2 == pytest.approx(t_quantile(d.df) * math.sqrt(1.25), rel=1e-12)
+    assert d.estimate == pytest.approx(-0.5) and d.targets == 0
+
+
+def test_scenes_come_from_any_file_that_records_them_and_must_agree():
+    tokens = np.array(["a", "b", "c"])
+    x = {"m": np.array([1.0, 2.0, 3.0])}
+    with_scenes = PerTargetValues(tokens, x, np.array(["S", "S", "T"]))
+    _, clusters = align_per_target([[PerTargetValues(tokens, x)], [with_scenes]], [[2.0], [2.0]], "m")
+    assert clusters.tolist() == ["S", "S", "T"]  # an older file without scenes does not drop them
+    other = PerTargetValues(tokens, x, np.array(["S", "U", "T"]))
+    with pytest.raises(ValueError, match="disagree on the scene of 'b'"):
+        align_per_target([[with_scenes], [other]], [[2.0], [2.0]], "m")
+    # a NaN target is left out with its scene: two scenes down to one decide nothing
+    a = np.array([[1.0, 2.0, np.nan], [1.5, 2.5, 0.0]])
+    d = paired_interval(a, a + 0.1, np.array(["S", "S", "T"]))
+    assert d.clusters == 1 and math.isinf(d.high)
 
 
 def test_paper_differences_at_rounding_level_are_no_claim():
