@@ -195,3 +195,19 @@ def reference_kmeans(
             centres, rows_comparable = kmeans._lloyd_update(x, labels, dist, k, centres, w)
             previous, comparable = labels, bool(rows_comparable.all())
         return kmeans._result(x, xt, x_sq, centres, k, w)
+
+
+def adam_steps(model: torch.nn.Module, batch: object, steps: int = 100, lr: float = 1e-3) -> list[float]:
+    """Train a :class:`~predzoo.model.Predictor` on one batch for ``steps`` Adam steps and return each
+    step's total loss: the loop of a decoder plugin's learning test."""
+    import torch
+
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    losses = []
+    for _ in range(steps):
+        loss = model.loss(batch, model(batch))["total"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    return losses

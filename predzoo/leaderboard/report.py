@@ -210,7 +210,14 @@ def choose_decoder(plan: Plan, row: Row, records: Sequence[RunRecord]) -> Choice
     return Choice(row, min(finished, key=finished.__getitem__) if finished else row.decoder, scores)
 
 
-def table_results(plan: Plan, table: Table, records: Sequence[RunRecord]) -> list[RowResult]:
+def table_results(
+    plan: Plan,
+    table: Table,
+    records: Sequence[RunRecord],
+    targets: dict[tuple[str, str], list[PerTarget]],
+) -> list[RowResult]:
+    """The table's rows with their finished seeds; ``targets`` is :func:`combo_targets` (loaded once for
+    every table)."""
     recs = by_key(records)
     rows = []
     for row in table.rows:
@@ -218,7 +225,7 @@ def table_results(plan: Plan, table: Table, records: Sequence[RunRecord]) -> lis
             row = dataclasses.replace(row, decoder=choose_decoder(plan, row, records).chosen)
         mine = [recs[r.key] for r in plan.runs_of(row.combo) if r.key in recs]
         done = [r for r in mine if r.state == DONE and r.metrics]
-        per = [load_per_target(Path(r.run_dir) / PER_TARGET) if r.run_dir else None for r in done]
+        per = list(targets.get(row.combo, ()))  # the same runs in the same order as ``done``
         rows.append(RowResult(row, [r.metrics for r in done], mine, per_target=per))
     if table.baseline:
         base = baseline_metrics(plan, records)
@@ -453,7 +460,7 @@ def write_report(
     results, targets = combo_results(plan, records), combo_targets(plan, records)
     all_comparisons: dict[str, list[dict[str, Any]]] = {}
     for table in plan.tables:
-        rows = table_results(plan, table, records)
+        rows = table_results(plan, table, records, targets)
         comps = comparisons(table, rows, results, targets)
         if comps:
             all_comparisons[table.name] = comps

@@ -18,7 +18,7 @@ from predzoo.model import Predictor
 from predzoo.model.sampling_decoder import displacement
 from predzoo.model.types import Targets
 from predzoo.registry import Presets, build_predictor, load_presets, registry_path
-from predzoo.testing import random_batch_samples
+from predzoo.testing import adam_steps, random_batch_samples
 from predzoo.training.priors import training_futures
 
 
@@ -159,15 +159,8 @@ def test_learns_to_rank_the_right_members(presets, fixture_caches, train_futures
     batch = collate([train_set[int(i)] for i in picks])
     model = make_model(presets, seed=1).train()
     model.decoder.set_priors(model.decoder.fit_priors(train_futures, seed=0))
-    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     before_ade = min_ade(model.predict(batch).traj, batch.target_future)
-    losses = []
-    for _ in range(100):
-        loss = model.loss(batch, model(batch))["total"]
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(float(loss.detach()))
+    losses = adam_steps(model, batch, lr=3e-3)
     after = model.predict(batch)
     after_ade = min_ade(after.traj, batch.target_future)
     assert losses[-1] < 0.3 * losses[0], losses[::10]

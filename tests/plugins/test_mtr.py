@@ -29,7 +29,7 @@ from predzoo.model import Predictor
 from predzoo.model.encoder import Encoder, EncoderConfig
 from predzoo.model.sampling_decoder import displacement
 from predzoo.registry import get_graph_layer_cls, list_decoders
-from predzoo.testing import random_batch_samples
+from predzoo.testing import adam_steps, random_batch_samples
 
 #: the full PGP encoder, as the ``gat2`` preset (its defaults): built here, not read from registry.toml,
 #: so these tests do not depend on whether (or how) the file has an ``mtr`` preset yet
@@ -145,14 +145,7 @@ def test_learns_the_fixture_targets(fixture_caches):
     batch = collate([train[int(i)] for i in picked])
     model = fitted(mtr_model(d_model=64, ffn_dim=128, num_heads=4), futures)
     before = min_ade(model, batch)
-    opt = torch.optim.Adam(model.parameters(), lr=2e-3)
-    losses = []
-    for _ in range(100):
-        loss = model.loss(batch, model(batch))["total"]
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(float(loss.detach()))
+    losses = adam_steps(model, batch, lr=2e-3)
     assert losses[0] > 0 and losses[-1] < 0.25 * losses[0], (losses[0], losses[-1])
     after = min_ade(model, batch)
     assert after < 0.6 * before, (before, after)

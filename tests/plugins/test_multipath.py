@@ -20,7 +20,7 @@ from predzoo.model.sampling_decoder import displacement
 from predzoo.model.types import Prediction, Targets
 from predzoo.options import config_dict
 from predzoo.registry import DecoderPreset, build_predictor, load_presets
-from predzoo.testing import random_batch_samples
+from predzoo.testing import adam_steps, random_batch_samples
 from predzoo.training.priors import training_futures
 
 # the preset is not in registry.toml yet: add it here with the plugin's defaults, as the block proposed
@@ -127,14 +127,7 @@ def test_learns_the_fixture_targets(fixture_caches):
         return float(displacement(pred.traj, batch.target_future).min(-1).values.mean())
 
     before = min_ade_10()
-    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
-    losses = []
-    for _ in range(100):
-        loss = model.loss(batch, model(batch))["total"]
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(float(loss.detach()))
+    losses = adam_steps(model, batch, lr=1e-3)
     after = min_ade_10()
     assert losses[-1] < losses[0] - 0.5 * abs(losses[0]), f"loss {losses[0]:.2f} -> {losses[-1]:.2f}"
     assert after < 0.7 * before, f"minADE_10 {before:.3f} -> {after:.3f}"
