@@ -28,6 +28,8 @@ _EXPORTS = {
     "Predictor": "predzoo.model",
     "Targets": "predzoo.model",
     "LeaderboardRow": "predzoo.leaderboard_rows",
+    "from_pretrained": "predzoo.zoo",
+    "shipped_models": "predzoo.zoo",
 }
 __all__ = sorted([*_EXPORTS, "__version__"])
 

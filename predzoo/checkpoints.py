@@ -203,9 +203,9 @@ def convert_checkpoint(old: str | Path, new: str | Path) -> dict[str, Any]:
     return load_checkpoint(new)
 
 
-def load_weights(model: nn.Module, state: Mapping[str, Any], where: str | Path) -> None:
-    """``model.load_state_dict(state)``, with a one-line error naming ``where`` and what differs when the
-    weights belong to another model (missing or unexpected keys, or the first shape that differs)."""
+def weight_differences(model: nn.Module, state: Mapping[str, Any]) -> list[str]:
+    """How the weights ``state`` differ from what ``model`` holds, in words: missing and unexpected
+    keys (the first of each), and the first shape that differs; empty when they fit."""
     own = model.state_dict()
     missing = [k for k in own if k not in state]
     unexpected = [k for k in state if k not in own]
@@ -221,6 +221,13 @@ def load_weights(model: nn.Module, state: Mapping[str, Any], where: str | Path) 
         parts.append(f"{len(unexpected)} unexpected (first {unexpected[0]})")
     if shapes:
         parts.append(f"shape of {shapes[0]}")
+    return parts
+
+
+def load_weights(model: nn.Module, state: Mapping[str, Any], where: str | Path) -> None:
+    """``model.load_state_dict(state)``, with a one-line error naming ``where`` and what differs when the
+    weights belong to another model (missing or unexpected keys, or the first shape that differs)."""
+    parts = weight_differences(model, state)
     if parts:
         raise CheckpointError(
             f"the weights in {where} belong to another model than its run config builds: {'; '.join(parts)}"
@@ -294,13 +301,20 @@ def load_model(
     :param decoder_options: decoder config fields to set on top of the run's own (checked like the run's;
         for inference-time options such as ``lane_filter_dist``). The returned checkpoint is unchanged.
     """
-    ckpt = load_checkpoint(Path(run_dir) / which)
+    return load_model_file(Path(run_dir) / which, decoder_options)
+
+
+def load_model_file(
+    path: str | Path, decoder_options: dict[str, Any] | None = None
+) -> tuple[Predictor, dict[str, Any]]:
+    """The model a checkpoint file rebuilds from its run config, with its weights, and the checkpoint
+    (see :func:`load_model`)."""
+    path = Path(path)
+    ckpt = load_checkpoint(path)
     try:
         run = RunConfig.from_dict(ckpt["run"])
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
-        raise CheckpointError(
-            f"checkpoint {Path(run_dir) / which} holds a damaged run config ({exc})"
-        ) from exc
+        raise CheckpointError(f"checkpoint {path} holds a damaged run config ({exc})") from exc
     if decoder_options:
         run = dataclasses.replace(run, decoder_options={**run.decoder_options, **decoder_options})
     try:
@@ -309,8 +323,8 @@ def load_model(
         raise
     except (KeyError, TypeError, ValueError, AttributeError, RuntimeError) as exc:
         raise CheckpointError(
-            f"checkpoint {Path(run_dir) / which} holds a run config this predzoo cannot build"
+            f"checkpoint {path} holds a run config this predzoo cannot build"
             f" ({type(exc).__name__}: {_reason(exc)})"
         ) from exc
-    load_weights(model, ckpt["model"], Path(run_dir) / which)
+    load_weights(model, ckpt["model"], path)
     return model, ckpt

@@ -29,6 +29,7 @@ COMMAND_MODULES = (
     "predzoo.commands.evaluate",
     "predzoo.commands.leaderboard",
     "predzoo.commands.checkpoint",
+    "predzoo.commands.models",
 )
 
 err_console = Console(stderr=True)

@@ -71,6 +71,10 @@ class RunConfig:
     #: early stopping: end fine-tuning after this many fine-tuning epochs without a better validation
     #: minADE_10 than the best so far (0: train every epoch). The epochs become an upper bound.
     patience: int = 0
+    #: start from these weights instead of the seed's initialisation: a shipped model's name
+    #: (``predzoo models``), a run folder (its ``best.pt``) or a checkpoint file ("": none). The
+    #: encoder's and decoder's shapes must match; a model that learns priors keeps the ones it brings.
+    init_from: str = ""
 
     @property
     def epochs(self) -> int:
@@ -139,6 +143,8 @@ class RunConfig:
         payload = {k: v for k, v in self.to_dict().items() if k != "num_workers"}
         if not self.patience:  # digests of runs without early stopping stay those of before it existed
             payload.pop("patience")
+        if not self.init_from:  # ... and those of runs from scratch those of before fine-tuning existed
+            payload.pop("init_from")
         if self.lr_schedule == "step":  # ... and those of step-decay runs those of before cosine existed
             payload.pop("lr_schedule")
             payload.pop("lr_min_ratio")

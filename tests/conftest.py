@@ -27,3 +27,13 @@ def fixture_caches(adapter, tmp_path_factory):
     prepare(adapter, "mini_train", root / "train")
     prepare(adapter, "mini_val", root / "val")
     return root / "train", root / "val"
+
+
+@pytest.fixture(scope="session")
+def sumo_tiny(tmp_path_factory):
+    """SUMO-town's ``tiny`` preset, seed 0, simulated once per session (tests only read it)."""
+    pytest.importorskip("sumolib")
+    pytest.importorskip("sumo")
+    from predzoo.synth.sumo_town import synthesize
+
+    return synthesize(tmp_path_factory.mktemp("sumo-tiny") / "sumo-town-tiny-seed0", "tiny", seed=0)

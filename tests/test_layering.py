@@ -135,7 +135,7 @@ FLOORS: tuple[tuple[str, ...], ...] = (
     ("predzoo.synth",),
     ("predzoo.evaluation",),
     ("predzoo.plots",),
-    ("predzoo.checkpoints",),
+    ("predzoo.checkpoints", "predzoo.zoo"),
     ("predzoo.training",),
     ("predzoo.pipeline",),
     ("predzoo.leaderboard",),

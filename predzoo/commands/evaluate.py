@@ -23,8 +23,10 @@ DATASET_HELP = (
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    ev = sub.add_parser("evaluate", help="score a run's best checkpoint on a prepared cache")
-    ev.add_argument("--run", type=Path, required=True, help="run folder (holds best.pt)")
+    ev = sub.add_parser(
+        "evaluate", help="score a run's best checkpoint or a shipped model on a prepared cache"
+    )
+    add_model_flags(ev)
     ev.add_argument("--cache", type=Path, required=True, help="prepared cache of the split to score")
     ev.add_argument(
         "--dataroot",
@@ -40,7 +42,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     sm = sub.add_parser(
         "submit", help="write the challenge submission (global frame): nuScenes JSON, AV2 parquet"
     )
-    sm.add_argument("--run", type=Path, required=True)
+    add_model_flags(sm)
     sm.add_argument("--cache", type=Path, required=True)
     sm.add_argument("--dataset", default=None, help=DATASET_HELP)
     sm.add_argument(
@@ -55,10 +57,33 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     sh = sub.add_parser("show", help="render samples of a cache (and a run's predictions) as PNGs")
     sh.add_argument("--cache", type=Path, required=True)
     sh.add_argument("--index", type=int, nargs="+", default=[0], help="sample indices")
-    sh.add_argument("--run", type=Path, default=None, help="draw this run's predictions too")
+    add_model_flags(sh, required=False, what="draw its predictions too")
     sh.add_argument("--out", type=Path, default=Path("plots"), help="folder for the PNGs")
     add_decoder_option_flag(sh)
     sh.set_defaults(func=show_command)
+
+
+def add_model_flags(p: argparse.ArgumentParser, required: bool = True, what: str = "") -> None:
+    """``--run FOLDER`` or ``--model NAME``: a trained run or a shipped model (``predzoo models``)."""
+    which = p.add_mutually_exclusive_group(required=required)
+    tail = f"; {what}" if what else ""
+    which.add_argument("--run", type=Path, default=None, help=f"a run folder (holds best.pt){tail}")
+    which.add_argument(
+        "--model", default=None, help=f"a shipped model by name (`predzoo models` lists them){tail}"
+    )
+
+
+def open_model(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
+    """The model ``--run`` or ``--model`` names, with the ``--decoder-option`` fields set, and its
+    checkpoint."""
+    options = decoder_options(args.decoder_option)
+    if args.model is not None:
+        from predzoo.zoo import load_shipped
+
+        return load_shipped(args.model, decoder_options=options)
+    from predzoo.checkpoints import load_model
+
+    return load_model(args.run, decoder_options=options)
 
 
 def add_decoder_option_flag(p: argparse.ArgumentParser) -> None:
@@ -88,11 +113,10 @@ def decoder_options(pairs: list[str]) -> dict[str, object]:
 
 
 def _scored(args: argparse.Namespace) -> tuple[Any, Iterator[Any]]:
-    from predzoo.checkpoints import load_model
     from predzoo.data.dataset import CacheDataset, make_loader
     from predzoo.evaluation.evaluate import predictions
 
-    model, ckpt = load_model(args.run, decoder_options=decoder_options(args.decoder_option))
+    model, ckpt = open_model(args)
     dataset = CacheDataset(args.cache)
     return dataset, predictions(model, make_loader(dataset, 32), seed=ckpt["run"]["seed"])
 
@@ -100,7 +124,6 @@ def _scored(args: argparse.Namespace) -> tuple[Any, Iterator[Any]]:
 def evaluate_command(args: argparse.Namespace) -> int:
     """Score the run on the cache by the code path of ``predzoo run`` (predzoo's metrics, and with
     ``--dataroot`` the maps' and the dataset's own benchmark metrics); writes nothing into the run."""
-    from predzoo.checkpoints import load_model
     from predzoo.data.dataset import CacheDataset
     from predzoo.data.manifest import read_manifest
     from predzoo.evaluation.metrics import format_table, json_metrics, non_finite
@@ -109,7 +132,7 @@ def evaluate_command(args: argparse.Namespace) -> int:
 
     name = check_cache_dataset(args.dataset, args.cache)
     check_dataroot_folder(args.dataroot)
-    model, ckpt = load_model(args.run, decoder_options=decoder_options(args.decoder_option))
+    model, ckpt = open_model(args)
     dataset = CacheDataset(args.cache)
     adapter, maps = None, None
     if args.dataroot is not None:
@@ -147,7 +170,8 @@ def evaluate_command(args: argparse.Namespace) -> int:
         from predzoo.commands.run import dataset_table_metrics
 
         columns = dataset_table_metrics(name)
-        console.print(format_table({str(args.run): metrics}, columns), soft_wrap=True, highlight=False)
+        label = args.model if args.model is not None else str(args.run)
+        console.print(format_table({label: metrics}, columns), soft_wrap=True, highlight=False)
     return 0
 
 
@@ -191,10 +215,8 @@ def show_command(args: argparse.Namespace) -> int:
     if bad:
         raise PredzooError(f"sample index {bad[0]} out of range: the cache holds {len(dataset)} samples")
     model = None
-    if args.run is not None:
-        from predzoo.checkpoints import load_model
-
-        model, _ = load_model(args.run, decoder_options=decoder_options(args.decoder_option))
+    if args.run is not None or args.model is not None:
+        model, _ = open_model(args)
     args.out.mkdir(parents=True, exist_ok=True)
     for i in args.index:
         batch = collate([dataset[i]])

@@ -74,6 +74,13 @@ def _common(p: argparse.ArgumentParser) -> None:
     add_sample_flags(p)
     p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:N (default cpu)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    p.add_argument(
+        "--init-from",
+        default=None,
+        metavar="MODEL",
+        help="fine-tune: start from a shipped model (`predzoo models`), a run folder or a checkpoint file;"
+        " its encoder's and decoder's shapes must match --encoder and --decoder",
+    )
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -123,6 +130,8 @@ def run_config_from_args(args: argparse.Namespace, seed: int | None = None) -> R
         if value is not None:
             fields[name] = value
     fields.update(sample_counts(args))
+    if getattr(args, "init_from", None):
+        fields["init_from"] = args.init_from
     return RunConfig.from_dict(fields)
 
 

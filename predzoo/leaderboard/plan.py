@@ -361,7 +361,8 @@ def with_plugin_decoders(text: str, names: Iterable[str]) -> str:
     )
 
 
-def _load_text(text: str) -> Presets:
+def presets_from_text(text: str) -> Presets:
+    """The presets of a registry text (a plan keeps the text its runs were built from)."""
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "registry.toml"
         path.write_text(text)
@@ -489,7 +490,7 @@ def build_plan(
     )
     text = with_plugin_decoders(text, missing)
     if missing:
-        presets = _load_text(text)
+        presets = presets_from_text(text)
 
     runs: dict[tuple[str, str, int], Run] = {}
     for table in chosen:

@@ -34,6 +34,7 @@ from predzoo.checkpoints import (
     load_weights,
     run_differences,
     save_atomic,
+    weight_differences,
     with_cache_horizon,
 )
 from predzoo.data.batch import NODE_YAW, Batch
@@ -46,6 +47,7 @@ from predzoo.run_config import RunConfig
 from predzoo.seeding import on_deterministic_kernels, step_generator
 from predzoo.training.priors import fit_training_priors
 from predzoo.training.tensorboard import EventLog, open_event_log
+from predzoo.zoo import resolve_weights
 
 #: the validation metric that picks the best checkpoint (lower is better)
 SELECT_METRIC = "minADE_10"
@@ -176,7 +178,9 @@ def train(
     ckpt = _checkpoint_to_resume(out, run, resume)
 
     model = build_model(run)
-    if ckpt is None and model.decoder.learns_priors:  # a resumed run's priors come with its weights
+    if ckpt is None and run.init_from:  # checked before anything is written
+        init_weights(model, run)
+    elif ckpt is None and model.decoder.learns_priors:  # a resumed run's priors come with its weights
         fit_training_priors(model.decoder, data.train_set, len(data.loader.dataset), run.seed)
     model = model.to(device)
     optimizer = _optimizer(run, model)
@@ -219,6 +223,19 @@ def train(
     return TrainResult(
         out, progress.best_epoch, progress.best_metric, progress.history, time.perf_counter() - t0
     )
+
+
+def init_weights(model: Predictor, run: RunConfig) -> None:
+    """Load the weights ``run.init_from`` names into ``model`` (priors included), after checking that
+    every encoder and decoder tensor has the shape this run's model gives it."""
+    ckpt, where = resolve_weights(run.init_from)
+    changed = weight_differences(model, ckpt["model"])
+    if changed:
+        raise CheckpointError(
+            f"--init-from {run.init_from}: the weights of {where} do not fit {run.encoder} + {run.decoder}:"
+            f" {'; '.join(changed)}"
+        )
+    load_weights(model, ckpt["model"], where)
 
 
 @dataclass

@@ -38,17 +38,12 @@ KS = [1, 5, 10]
 
 
 @pytest.fixture(scope="module", params=["fixture", "sumo-town-tiny"])
-def dataset(request, fixture_root, tmp_path_factory):
+def dataset(request, fixture_root):
     """(dataroot, version, test split, devkit helper)."""
     if request.param == "fixture":
         root, version, split = Path(fixture_root), FIXTURE_VERSION, "mini_val"
     else:
-        pytest.importorskip("sumolib")
-        pytest.importorskip("sumo")
-        from predzoo.synth.sumo_town import synthesize
-
-        root = synthesize(tmp_path_factory.mktemp("sumo") / "tiny", "tiny", seed=0)
-        version, split = "v1.0-trainval", "val"
+        root, version, split = request.getfixturevalue("sumo_tiny"), "v1.0-trainval", "val"
     helper = PredictHelper(NuScenes(version=version, dataroot=str(root), verbose=False))
     return root, version, split, helper
 

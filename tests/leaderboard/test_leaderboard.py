@@ -525,6 +525,50 @@ def test_rescore_scores_the_kept_checkpoints_to_the_same_metrics(full, tmp_path,
 
 
 @pytest.mark.slow
+def test_ship_writes_one_model_per_finished_row_that_loads_by_name_with_its_figures(
+    full, fixture_root, caches, tmp_path
+):
+    from predzoo.leaderboard.ship import CheckSplit, check_metrics, ship, split_facts
+    from predzoo.pipeline import DataSource
+    from predzoo.zoo import load_shipped
+
+    _, _, out, _ = full
+    check = CheckSplit(
+        DataSource(fixture_root, VERSION, *SPLITS), caches["test"], split_facts(caches["test"])
+    )
+    zoo = tmp_path / "zoo"
+    models, left = ship(out, zoo, check)
+    assert [m.name for m in models] == ["suc-pgp", "gat2-pgp", "gat2-lv_only"]  # in the tables' order
+    assert [line.split(" (")[0] for line in left] == ["gat2-broken", "gat2-nosuch"]
+    gat2 = models[1]
+    assert gat2.rows == ("Encoder ablations: + GAT x 2", "Decoder ablations: Traversals + LV")
+    for m in models:
+        run = json.loads((out / "runs" / m.facts["from_run"] / "metrics.json").read_text())
+        assert m.metrics == run["metrics"] and m.seed == run["run"]["seed"] == 0
+        model, ckpt = load_shipped(m.name, zoo)
+        assert "optimizer" not in ckpt
+        assert check_metrics(model, m.seed, check) == m.check_metrics
+        assert f"`{m.name}`" in m.card_text() or m.name in m.card_text()
+    again, _ = ship(out, zoo, check)  # shipping again replaces the zoo's own files
+    assert [m.sha256 for m in again] == [m.sha256 for m in models]
+
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("mine")
+    with pytest.raises(PredzooError, match="not a zoo"):
+        ship(out, mine, check)
+    assert [p.name for p in mine.iterdir()] == ["notes.txt"]
+
+
+def test_the_shipped_seed_is_the_one_nearest_the_median():
+    from predzoo.leaderboard.ship import median_seed
+
+    assert median_seed({0: 1.3, 1: 1.1, 2: 1.2}) == 2
+    assert median_seed({0: 1.0, 1: 2.0}) == 0  # a tie: the lower seed
+    assert median_seed({0: float("nan"), 1: 1.5, 2: 1.4, 3: 1.6}) in (1, 2)
+    assert median_seed({4: 1.0}) == 4
+
+
 def test_shards_merge_to_the_unsharded_tables(full, tmp_path, data, registry, caches):
     plan, _, out, _ = full
     parts = [tmp_path / "shard-1", tmp_path / "shard-2"]

@@ -227,15 +227,6 @@ def test_every_fixture_sample_has_one_ground_truth_out_edge_per_node(adapter):
     assert built > 100
 
 
-@pytest.fixture(scope="module")
-def sumo_tiny(tmp_path_factory):
-    pytest.importorskip("sumolib")
-    pytest.importorskip("sumo")
-    from predzoo.synth.sumo_town import synthesize
-
-    return synthesize(tmp_path_factory.mktemp("sumo-tiny") / "tiny", "tiny", seed=0)
-
-
 @pytest.mark.slow
 def test_every_sumo_town_tiny_sample_has_one_ground_truth_out_edge_per_node(sumo_tiny):
     adapter = NuScenesAdapter(sumo_tiny, "v1.0-trainval")

@@ -1,0 +1,205 @@
+"""The shipped models: listed, loaded by name, their cards' figures those of their runs, a re-score on
+the check split that catches any moved number, fine-tuning from one, and one line for a wrong name."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+
+import predzoo
+from predzoo.checkpoints import build_model, load_checkpoint
+from predzoo.cli import main
+from predzoo.data.batch import collate
+from predzoo.data.dataset import CacheDataset
+from predzoo.errors import CheckpointError, PredzooError
+from predzoo.leaderboard.ship import CHECK_TOLERANCE, check_split, metric_changes, recheck
+from predzoo.run_config import RunConfig
+from predzoo.training.trainer import init_weights
+from predzoo.zoo import INDEX, load_shipped, read_zoo, shipped
+
+ROOT = Path(__file__).resolve().parents[1]
+ZOO = read_zoo()
+pytestmark = pytest.mark.skipif(not ZOO.models, reason="this checkout ships no models")
+
+
+def error_line(err: str) -> str:
+    assert "Traceback" not in err, err
+    lines = [line for line in err.splitlines() if line.startswith("error:")]
+    assert len(lines) == 1, err
+    return lines[0]
+
+
+def card_rows(text: str, heading: str) -> dict[str, list[str]]:
+    """The rows of the first Markdown table after ``heading``: first cell → the other cells."""
+    part = text.split(heading, 1)[1]
+    rows = {}
+    for line in part.splitlines():
+        if line.startswith("| ") and not line.startswith("|---"):
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            rows[cells[0]] = cells[1:]
+        elif rows and not line.startswith("|"):
+            break
+    return rows
+
+
+def test_every_shipped_model_is_listed_and_its_card_shows_its_run_s_metrics(capsys):
+    assert main(["models"]) == 0
+    out = capsys.readouterr().out
+    source = ROOT / ZOO.source["leaderboard"]
+    for m in ZOO.models:
+        assert m.name in out
+        run = json.loads((source / "runs" / m.facts["from_run"] / "metrics.json").read_text())
+        assert m.metrics == run["metrics"]
+        assert m.run == run["run"] and m.seed == run["run"]["seed"] and m.best_epoch == run["best_epoch"]
+        rows = card_rows(m.card_text(), "## Metrics on")
+        for name, value in run["metrics"].items():
+            assert rows[name][0] == f"{value:.3f}", (m.name, name)
+            assert rows[name][1].startswith(f"{m.row_mean[name]:.3f}")
+        assert f"--seed {m.seed}" in m.card_text() and f"--encoder {m.encoder}" in m.card_text()
+    assert main(["models", "--json"]) == 0
+    listed = json.loads(capsys.readouterr().out)
+    assert [e["name"] for e in listed] == ZOO.names()
+
+
+def test_the_shipped_seed_is_the_row_s_median_and_the_row_mean_is_its_seeds(capsys):
+    source = ROOT / ZOO.source["leaderboard"]
+    runs = json.loads((source / "runs.json").read_text())["runs"]
+    for m in ZOO.models:
+        mine = [r for r in runs if (r["encoder"], r["decoder"]) == (m.encoder, m.decoder) and r["metrics"]]
+        values = sorted(r["metrics"]["minADE_10"] for r in mine)
+        assert m.metrics["minADE_10"] == values[len(values) // 2]
+        mean = sum(r["metrics"]["minADE_10"] for r in mine) / len(mine)
+        assert m.row_mean["minADE_10"] == pytest.approx(mean, rel=1e-12)
+
+
+def test_a_shipped_model_loads_by_name_and_predicts(fixture_caches):
+    name = ZOO.models[0].name
+    model = predzoo.from_pretrained(name)
+    assert not model.training
+    ckpt = load_checkpoint(shipped(name).weights_path)
+    assert "optimizer" not in ckpt
+    for key, value in model.state_dict().items():
+        assert torch.equal(value, ckpt["model"][key]), key
+    batch = collate([CacheDataset(fixture_caches[1])[i] for i in range(2)])
+    pred = model.predict(batch, generator=torch.Generator().manual_seed(0))
+    assert pred.traj.shape[:2] == pred.probs.shape and torch.isfinite(pred.traj).all()
+
+
+def test_evaluate_takes_a_shipped_model_by_name(fixture_caches, capsys):
+    name = ZOO.models[0].name
+    opts = ["--decoder-option", "eval_samples=50"]
+    assert main(["evaluate", "--model", name, "--cache", str(fixture_caches[1]), "--json", *opts]) == 0
+    metrics = json.loads(capsys.readouterr().out)
+    assert 0 < metrics["minADE_10"] < 100
+
+
+def test_a_wrong_name_is_one_line_with_the_known_names_and_a_did_you_mean(fixture_caches, capsys, tmp_path):
+    name = ZOO.models[0].name
+    typo = name[:-1]
+    assert main(["evaluate", "--model", typo, "--cache", str(fixture_caches[1])]) == 1
+    line = error_line(capsys.readouterr().err)
+    assert f"no shipped model named '{typo}'; did you mean '{name}'?" in line
+    assert all(n in line for n in ZOO.names())
+    assert main(["models", "card", typo]) == 1
+    assert "did you mean" in error_line(capsys.readouterr().err)
+    out = tmp_path / "run"
+    train = ["train", "--budget", "tiny", "--train-cache", str(fixture_caches[0])]
+    train += ["--val-cache", str(fixture_caches[1]), "--out", str(out), "--init-from", typo]
+    assert main(train) == 1
+    assert f"did you mean '{name}'?" in error_line(capsys.readouterr().err)
+    assert not out.exists()
+
+
+@pytest.fixture
+def zoo_copy(tmp_path) -> Path:
+    folder = tmp_path / "zoo"
+    shutil.copytree(ZOO.folder, folder, ignore=shutil.ignore_patterns("__pycache__", "*.py"))
+    return folder
+
+
+def _edit_index(folder: Path, edit) -> None:
+    index = json.loads((folder / INDEX).read_text())
+    edit(index["models"][0])
+    (folder / INDEX).write_text(json.dumps(index))
+
+
+def test_a_shipped_model_that_no_longer_matches_the_code_fails_naming_it_and_what_changed(zoo_copy):
+    name = ZOO.models[0].name
+
+    def wider(entry):  # what a change of the encoder's default width would do to the rebuilt model
+        entry["architecture"]["encoder"]["hidden_dim"] = 48
+
+    _edit_index(zoo_copy, wider)
+    with pytest.raises(CheckpointError, match=rf"^shipped model {name} no longer matches .*shape of ") as exc:
+        load_shipped(name, zoo_copy)
+    assert "\n" not in str(exc.value)
+
+    def renamed(entry):  # a config field this predzoo does not have (one removed or renamed since)
+        entry["architecture"]["encoder"].pop("hidden_dim")
+        entry["architecture"]["encoder"]["hidden_size"] = 32
+
+    _edit_index(zoo_copy, renamed)
+    with pytest.raises(PredzooError, match=rf"shipped model {name}: encoder: unknown key 'hidden_size'"):
+        load_shipped(name, zoo_copy)
+
+
+def test_damaged_weights_are_refused_by_their_digest(zoo_copy):
+    entry = read_zoo(zoo_copy).models[0]
+    path = zoo_copy / entry.weights
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="does not match its SHA-256"):
+        load_shipped(entry.name, zoo_copy)
+
+
+def test_metric_changes_name_each_metric_and_both_values():
+    stored = {"minADE_10": 1.0, "OffRoadRate": 0.05, "lanes_10": None}
+    assert metric_changes(stored, {**stored, "minADE_10": 1.0 + CHECK_TOLERANCE / 2}) == []
+    moved = metric_changes(stored, {**stored, "minADE_10": 1.00001, "lanes_10": 2.0})
+    assert moved[0] == "lanes_10: stored None, now 2.0"
+    assert moved[1].startswith("minADE_10: stored 1.0, now 1.00001 (moved +1e-05)")
+    assert metric_changes(stored, {"minADE_10": 1.0, "OffRoadRate": 0.05}) == [
+        "lanes_10: stored None, now 'absent'"
+    ]
+
+
+@pytest.mark.slow
+def test_the_ci_model_re_scored_on_the_check_split_gives_its_stored_values(sumo_tiny, monkeypatch, tmp_path):
+    """Data preparation, the lane graph, the encoder, the decoder and the metrics: a change to any of
+    them that moves a number fails here, naming the metric and both values."""
+    monkeypatch.setenv("PREDZOO_HOME", str(tmp_path / "home"))
+    split = check_split(workers=1, dataroot=sumo_tiny)
+    assert split.description["tokens_digest"] == ZOO.check["tokens_digest"]
+    assert recheck(ZOO.check["model"], split) == []
+
+
+def test_fine_tuning_starts_from_the_shipped_weights_after_checking_shapes(fixture_caches, tmp_path, capsys):
+    m = ZOO.models[0]
+    run = RunConfig(encoder=m.encoder, decoder=m.decoder, init_from=m.name)
+    model = build_model(run)
+    init_weights(model, run)
+    for key, value in model.state_dict().items():
+        assert torch.equal(value, load_checkpoint(m.weights_path)["model"][key]), key
+    assert RunConfig(encoder=m.encoder, decoder=m.decoder).digest() != run.digest()
+
+    out = tmp_path / "tuned"
+    train = ["train", "--budget", "tiny", "--pretrain-epochs", "0", "--finetune-epochs", "1"]
+    train += ["--num-samples", "20", "--train-cache", str(fixture_caches[0])]
+    train += ["--val-cache", str(fixture_caches[1]), "--encoder", m.encoder]
+    assert main([*train, "--decoder", m.decoder, "--out", str(out), "--init-from", m.name]) == 0
+    assert json.loads((out / "run.json").read_text())["run"]["init_from"] == m.name
+    capsys.readouterr()
+
+    other = "mtp" if m.decoder != "mtp" else "pgp"
+    assert main([*train, "--decoder", other, "--out", str(tmp_path / "other"), "--init-from", m.name]) == 1
+    line = error_line(capsys.readouterr().err)
+    assert re.search(
+        rf"--init-from {m.name}: the weights of shipped model {m.name} do not fit .*missing", line
+    )
+    assert not (tmp_path / "other").exists()
