@@ -148,6 +148,24 @@ def test_a_shipped_model_that_no_longer_matches_the_code_fails_naming_it_and_wha
         load_shipped(name, zoo_copy)
 
 
+def test_an_index_cannot_point_outside_its_folder(zoo_copy):
+    name = ZOO.models[0].name
+
+    def escaping(entry):
+        entry["weights"] = f"../{name}.pt"
+
+    _edit_index(zoo_copy, escaping)
+    with pytest.raises(PredzooError, match=re.escape(f"the files of {name} are not weights/{name}.pt")):
+        read_zoo(zoo_copy)
+
+    def pathlike(entry):
+        entry["name"] = "../evil"
+
+    _edit_index(zoo_copy, pathlike)
+    with pytest.raises(PredzooError, match=re.escape("'../evil' is not a model name")):
+        read_zoo(zoo_copy)
+
+
 def test_damaged_weights_are_refused_by_their_digest(zoo_copy):
     entry = read_zoo(zoo_copy).models[0]
     path = zoo_copy / entry.weights

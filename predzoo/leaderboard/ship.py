@@ -27,6 +27,7 @@ from predzoo.data.adapter import DEFAULT_DATASET
 from predzoo.data.manifest import read_manifest
 from predzoo.errors import PredzooError
 from predzoo.evaluation.metrics import json_metrics
+from predzoo.files import refuse_links
 from predzoo.leaderboard.plan import Plan, presets_from_text
 from predzoo.leaderboard.report import RowResult, combo_targets, found_in, load_output, table_results
 from predzoo.leaderboard.worker import read_json
@@ -246,6 +247,9 @@ def _check_out(out: Path) -> None:
         return
     if not out.is_dir():
         raise PredzooError(f"--out {out} is a file, not a folder")
+    refuse_links(out, [INDEX, "weights", "cards"])
+    for sub in ("weights", "cards"):
+        refuse_links(out / sub, ["*"])
     ours = {INDEX, "weights", "cards", "__init__.py", "__pycache__"}
     others = sorted(p.name for p in out.iterdir() if p.name not in ours)
     if others and not (out / INDEX).is_file():

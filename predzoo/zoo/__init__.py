@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 from importlib import resources
@@ -34,6 +35,8 @@ from predzoo.registry import get_decoder, get_graph_layer_cls
 
 #: the index of a zoo folder, and the version of its layout this predzoo reads
 INDEX, FORMAT = "models.json", 1
+#: what a model's name may be: it names its files, so no path separators and no leading dot
+NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
 
 
 @dataclass(frozen=True)
@@ -72,6 +75,16 @@ class ShippedModel:
 
     @classmethod
     def from_json(cls, entry: Mapping[str, Any], folder: Path) -> ShippedModel:
+        """An index entry, checked: its name is a plain name and its files lie where a zoo keeps them
+        (``weights/NAME.pt``, ``cards/NAME.md``), so an index cannot point outside its folder."""
+        name = entry.get("name") if isinstance(entry, Mapping) else None
+        if not isinstance(name, str) or not NAME.fullmatch(name):
+            raise PredzooError(f"{folder / INDEX}: {name!r} is not a model name (letters, digits, _ . -)")
+        files = (entry.get("weights"), entry.get("card"))
+        if files != (f"weights/{name}.pt", f"cards/{name}.md"):
+            raise PredzooError(
+                f"{folder / INDEX}: the files of {name} are not weights/{name}.pt and cards/{name}.md"
+            )
         try:
             return cls(
                 name=str(entry["name"]),
@@ -98,9 +111,7 @@ class ShippedModel:
                 folder=folder,
             )
         except (KeyError, TypeError, ValueError) as exc:
-            raise PredzooError(
-                f"{folder / INDEX}: the entry of {entry.get('name', '?')!r} is damaged ({exc!r})"
-            ) from exc
+            raise PredzooError(f"{folder / INDEX}: the entry of {name!r} is damaged ({exc!r})") from exc
 
     def to_json(self) -> dict[str, Any]:
         out = {f: getattr(self, f) for f in self.__dataclass_fields__ if f != "folder"}
