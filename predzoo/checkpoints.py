@@ -301,15 +301,7 @@ def load_model(
     :param decoder_options: decoder config fields to set on top of the run's own (checked like the run's;
         for inference-time options such as ``lane_filter_dist``). The returned checkpoint is unchanged.
     """
-    return load_model_file(Path(run_dir) / which, decoder_options)
-
-
-def load_model_file(
-    path: str | Path, decoder_options: dict[str, Any] | None = None
-) -> tuple[Predictor, dict[str, Any]]:
-    """The model a checkpoint file rebuilds from its run config, with its weights, and the checkpoint
-    (see :func:`load_model`)."""
-    path = Path(path)
+    path = Path(run_dir) / which
     ckpt = load_checkpoint(path)
     try:
         run = RunConfig.from_dict(ckpt["run"])

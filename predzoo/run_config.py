@@ -75,6 +75,9 @@ class RunConfig:
     #: (``predzoo models``), a run folder (its ``best.pt``) or a checkpoint file ("": none). The
     #: encoder's and decoder's shapes must match; a model that learns priors keeps the ones it brings.
     init_from: str = ""
+    #: the SHA-256 of the file ``init_from`` named when the run began: the same name may ship other
+    #: weights later, and a run that started from them is another run
+    init_digest: str = ""
 
     @property
     def epochs(self) -> int:
@@ -145,6 +148,7 @@ class RunConfig:
             payload.pop("patience")
         if not self.init_from:  # ... and those of runs from scratch those of before fine-tuning existed
             payload.pop("init_from")
+            payload.pop("init_digest")
         if self.lr_schedule == "step":  # ... and those of step-decay runs those of before cosine existed
             payload.pop("lr_schedule")
             payload.pop("lr_min_ratio")

@@ -20,7 +20,7 @@ from predzoo.errors import CheckpointError, PredzooError
 from predzoo.leaderboard.ship import CHECK_TOLERANCE, check_split, metric_changes, recheck
 from predzoo.run_config import RunConfig
 from predzoo.training.trainer import init_weights
-from predzoo.zoo import INDEX, load_shipped, read_zoo, shipped
+from predzoo.zoo import INDEX, load_shipped, read_zoo, resolve_weights, shipped
 
 ROOT = Path(__file__).resolve().parents[1]
 ZOO = read_zoo()
@@ -166,6 +166,41 @@ def test_an_index_cannot_point_outside_its_folder(zoo_copy):
         read_zoo(zoo_copy)
 
 
+@pytest.mark.parametrize(
+    "damage, message",
+    [
+        (lambda index: index.update(models=None), "its models must be a list"),
+        (lambda index: index["models"].append(index["models"][0]), "twice"),
+        (
+            lambda index: index["models"][0]["metrics"].update(minADE_10="1.1"),
+            "are not metric names and numbers",
+        ),
+        (lambda index: index["models"][0].pop("sha256"), "is damaged"),
+    ],
+)
+def test_a_damaged_index_is_one_line(zoo_copy, damage, message, capsys):
+    index = json.loads((zoo_copy / INDEX).read_text())
+    damage(index)
+    (zoo_copy / INDEX).write_text(json.dumps(index))
+    assert main(["models", "--zoo", str(zoo_copy)]) == 1
+    assert message in error_line(capsys.readouterr().err)
+
+
+def test_init_from_prefers_the_shipped_name_and_a_run_never_starts_on_a_bad_one(
+    tmp_path, monkeypatch, capsys
+):
+    name = ZOO.models[0].name
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / name).mkdir()  # a folder named like the model: the name still means the shipped model
+    assert resolve_weights(name)[1:] == (f"shipped model {name}", ZOO.models[0].sha256)
+    with pytest.raises(CheckpointError, match="no checkpoint at"):
+        resolve_weights(f"./{name}")
+    monkeypatch.setenv("PREDZOO_HOME", str(tmp_path / "home"))
+    assert main(["run", "--init-from", name[:-1], "--out", str(tmp_path / "runs")]) == 1
+    assert "did you mean" in error_line(capsys.readouterr().err)
+    assert not (tmp_path / "home").exists() and not (tmp_path / "runs").exists()  # nothing simulated
+
+
 def test_damaged_weights_are_refused_by_their_digest(zoo_copy):
     entry = read_zoo(zoo_copy).models[0]
     path = zoo_copy / entry.weights
@@ -211,7 +246,8 @@ def test_fine_tuning_starts_from_the_shipped_weights_after_checking_shapes(fixtu
     train += ["--num-samples", "20", "--train-cache", str(fixture_caches[0])]
     train += ["--val-cache", str(fixture_caches[1]), "--encoder", m.encoder]
     assert main([*train, "--decoder", m.decoder, "--out", str(out), "--init-from", m.name]) == 0
-    assert json.loads((out / "run.json").read_text())["run"]["init_from"] == m.name
+    stored = json.loads((out / "run.json").read_text())["run"]
+    assert stored["init_from"] == m.name and stored["init_digest"] == m.sha256
     capsys.readouterr()
 
     other = "mtp" if m.decoder != "mtp" else "pgp"

@@ -54,10 +54,17 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     ship.add_argument("--from", dest="source", type=Path, required=True, help="leaderboard output folder")
     ship.add_argument(
-        "--out", type=Path, default=None, help="zoo folder to write (default: the installed package's)"
+        "--out",
+        type=Path,
+        required=True,
+        help="zoo folder to write: new, empty or a zoo (the package's is predzoo/zoo in a checkout)",
     )
     ship.add_argument("--workers", type=int, default=2, help="processes for preparing the check cache")
     ship.set_defaults(func=ship_command)
+    for p in (card, check):  # after the action too; SUPPRESS keeps a --zoo given before it
+        p.add_argument(
+            "--zoo", type=Path, default=argparse.SUPPRESS, help="a zoo folder other than the package's"
+        )
 
 
 def _cell(value: float | None, mean: float | None, half: float | None) -> str:
@@ -133,16 +140,18 @@ def check_command(args: argparse.Namespace) -> int:
                 f"[red]{name}: {len(changes)} metric(s) moved[/]: " + "; ".join(changes), soft_wrap=True
             )
         else:
-            console.print(f"{name}: every metric within {zoo.check.get('tolerance')} of its stored value")
+            console.print(
+                f"{name}: every metric within {zoo.check.get('tolerance')} of its stored value",
+                highlight=False,
+            )
     return 1 if failed else 0
 
 
 def ship_command(args: argparse.Namespace) -> int:
     from predzoo.commands.data import progress_bar, synth_progress
     from predzoo.leaderboard.ship import check_split, ship
-    from predzoo.zoo import zoo_folder
 
-    out = args.out or args.zoo or zoo_folder()
+    out = args.out
     with progress_bar() as bar:
         task = bar.add_task("SUMO-town tiny", total=100)
         split = check_split(args.workers, synth_progress(bar, task))

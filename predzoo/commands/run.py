@@ -130,9 +130,11 @@ def run_config_from_args(args: argparse.Namespace, seed: int | None = None) -> R
         if value is not None:
             fields[name] = value
     fields.update(sample_counts(args))
-    if getattr(args, "init_from", None):
-        fields["init_from"] = args.init_from
-    return RunConfig.from_dict(fields)
+    if not getattr(args, "init_from", None):
+        return RunConfig.from_dict(fields)
+    from predzoo.training.trainer import check_init_from
+
+    return check_init_from(RunConfig.from_dict({**fields, "init_from": args.init_from}))
 
 
 def add_sample_flags(p: argparse.ArgumentParser) -> None:

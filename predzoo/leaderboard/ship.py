@@ -13,6 +13,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
+import shutil
 import statistics
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -36,7 +38,7 @@ from predzoo.pipeline import SUMO_VERSION, DataSource, ensure_cache, scoring_map
 from predzoo.run_config import RunConfig
 from predzoo.training.budgets import budget
 from predzoo.training.trainer import SELECT_METRIC
-from predzoo.zoo import FORMAT, INDEX, ShippedModel, file_sha256, load_entry, load_shipped, read_zoo
+from predzoo.zoo import FORMAT, INDEX, ShippedModel, Zoo, file_sha256, load_entry, load_shipped, read_zoo
 
 #: the split every shipped model is re-scored on: small, and made the same way on every machine
 CHECK_PRESET, CHECK_SEED = "tiny", 0
@@ -55,8 +57,10 @@ KEPT = (
     "model_description",
     "predzoo_version",
 )
-#: the model CI re-scores, where the zoo has it (else its first)
+#: the model CI re-scores, where the zoo has it (else its first): the paper's full model
 CHECK_MODEL = "gat2-pgp"
+#: where ``ship`` stages a zoo before moving it into place, and the files of the package's own zoo folder
+STAGING, PACKAGE_FILES = ".ship", ("__init__.py", "__pycache__")
 
 
 @dataclass(frozen=True)
@@ -138,7 +142,8 @@ def recheck(name: str, check: CheckSplit, folder: str | Path | None = None) -> l
         for k in ("samples", "tokens_digest", "scene_config_digest")
         if zoo.check.get(k) != check.description.get(k)
     ]
-    return data + metric_changes(entry.check_metrics, check_metrics(model, entry.seed, check))
+    tolerance = float(zoo.check.get("tolerance", CHECK_TOLERANCE))
+    return data + metric_changes(entry.check_metrics, check_metrics(model, entry.seed, check), tolerance)
 
 
 def median_seed(values: dict[int, float]) -> int:
@@ -186,31 +191,61 @@ def ship(
     on_model: Callable[[str], None] | None = None,
 ) -> tuple[list[ShippedModel], list[str]]:
     """Write the zoo of ``leaderboard``'s finished rows into ``out``; returns the models and what was
-    left out. ``out`` must be new, empty or a zoo (whose old files are replaced; nothing else is touched)."""
+    left out. ``out`` must be new, empty or a zoo predzoo wrote. Everything is written and checked in
+    ``out/.ship`` first and moved into place at the end, the index last, so a failure leaves the old zoo
+    as it was; of the old zoo's files only those its index listed are replaced or removed."""
     leaderboard, out = Path(leaderboard), Path(out)
     plan, records, _ = load_output(leaderboard)
     found_in(leaderboard, records)
-    _check_out(out)
+    old = _check_out(out)
     candidates, left = finished_rows(plan, records)
+    if not candidates:
+        raise PredzooError(
+            f"no row of {leaderboard} has all its seeds finished: nothing to ship ({out} is unchanged)"
+        )
     presets = presets_from_text(plan.registry_text)
     sweep = read_json(leaderboard / "runs.json") or {}
-    entries: list[dict[str, Any]] = []
-    for (encoder, decoder), cand in candidates.items():
-        name = f"{encoder}-{decoder}"
-        if on_model is not None:
-            on_model(name)
-        done = [r for r in cand.result.records if r.metrics]
-        seed = median_seed({r.seed: float(r.metrics.get(MEDIAN_METRIC, math.nan)) for r in done})
-        rec = next(r for r in done if r.seed == seed)
-        run_dir = Path(rec.run_dir or "")
-        if not (run_dir / BEST).is_file():
-            left.append(f"{name}: seed {seed}'s {BEST} is not in {run_dir} (was it kept?)")
-            continue
-        entries.append(_ship_one(name, cand, seed, run_dir, plan, presets, out, check))
+    staging = out / STAGING
+    shutil.rmtree(staging, ignore_errors=True)  # an interrupted ship's (``_check_out`` allows only ours)
+    for sub in ("weights", "cards"):
+        (staging / sub).mkdir(parents=True)
+    try:
+        entries: list[dict[str, Any]] = []
+        for (encoder, decoder), cand in candidates.items():
+            name = f"{encoder}-{decoder}"
+            if on_model is not None:
+                on_model(name)
+            done = [r for r in cand.result.records if r.metrics]
+            seed = median_seed({r.seed: float(r.metrics.get(MEDIAN_METRIC, math.nan)) for r in done})
+            rec = next(r for r in done if r.seed == seed)
+            if not rec.run_dir or not (Path(rec.run_dir) / BEST).is_file():
+                left.append(
+                    f"{name}: seed {seed}'s {BEST} is not in {leaderboard / 'runs' / rec.folder} (was it kept?)"
+                )
+                continue
+            entries.append(_ship_one(name, cand, seed, Path(rec.run_dir), plan, presets, staging, check))
+        if not entries:
+            raise PredzooError(
+                f"no finished row of {leaderboard} kept its {BEST}: nothing to ship ({out} is unchanged)"
+            )
+        index = _index(leaderboard, plan, sweep, check, entries)
+        for e in entries:
+            card = model_card(ShippedModel.from_json(e, staging), index["source"], index["check"])
+            (staging / e["card"]).write_text(card)
+        (staging / INDEX).write_text(json.dumps(index, indent=1, allow_nan=False) + "\n")
+        read_zoo(staging)  # the index reads back before anything of the old zoo is touched
+        _move_into_place(staging, out, entries, old)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return list(read_zoo(out).models), left
+
+
+def _index(
+    leaderboard: Path, plan: Plan, sweep: dict[str, Any], check: CheckSplit, entries: list[dict[str, Any]]
+) -> dict[str, Any]:
     names = [e["name"] for e in entries]
-    index = {
+    return {
         "format": FORMAT,
-        "predzoo_version": __version__,
         "source": {
             "leaderboard": str(leaderboard),
             "data": dataclasses.asdict(plan.data),
@@ -224,45 +259,63 @@ def ship(
         },
         "check": {
             **check.description,
-            "model": CHECK_MODEL if CHECK_MODEL in names else (names[0] if names else None),
+            "model": CHECK_MODEL if CHECK_MODEL in names else names[0],
             "tolerance": CHECK_TOLERANCE,
         },
         "models": entries,
     }
-    _remove_stale(out, {e["weights"] for e in entries} | {e["card"] for e in entries})
-    zoo_source = index["source"]
-    for e in entries:
-        model = ShippedModel.from_json(e, out)
-        (out / e["card"]).write_text(model_card(model, zoo_source, index["check"]))
-    tmp = out / f".{INDEX}.tmp"
-    tmp.write_text(json.dumps(index, indent=1, allow_nan=False) + "\n")
-    tmp.replace(out / INDEX)
-    return list(read_zoo(out).models), left
 
 
-def _check_out(out: Path) -> None:
-    """Refuse to write into a folder that holds anything but a zoo (a user's files stay untouched)."""
-    if not out.exists():
-        out.mkdir(parents=True)
-        return
-    if not out.is_dir():
-        raise PredzooError(f"--out {out} is a file, not a folder")
-    refuse_links(out, [INDEX, "weights", "cards"])
+def _move_into_place(staging: Path, out: Path, entries: list[dict[str, Any]], old: Zoo | None) -> None:
+    """Rename the staged files into ``out``, the index last, then delete the old index's files that
+    the new one no longer lists."""
+    new = {rel for e in entries for rel in (e["weights"], e["card"])}
     for sub in ("weights", "cards"):
-        refuse_links(out / sub, ["*"])
-    ours = {INDEX, "weights", "cards", "__init__.py", "__pycache__"}
-    others = sorted(p.name for p in out.iterdir() if p.name not in ours)
-    if others and not (out / INDEX).is_file():
-        raise PredzooError(f"--out {out} holds files that are not a zoo ({others[0]}, …); pick a new folder")
-
-
-def _remove_stale(out: Path, keep: set[str]) -> None:
-    """Delete the weights and cards an earlier index of ``out`` listed and the new one does not."""
-    old = read_zoo(out) if (out / INDEX).is_file() else None
+        (out / sub).mkdir(exist_ok=True)
+    for rel in sorted(new):
+        os.replace(staging / rel, out / rel)
+    os.replace(staging / INDEX, out / INDEX)
     for m in old.models if old else ():
         for rel in (m.weights, m.card):
-            if rel not in keep:
+            if rel not in new:
                 (out / rel).unlink(missing_ok=True)
+
+
+def _check_out(out: Path) -> Zoo | None:
+    """The zoo ``out`` holds (None for a new or empty folder); anything else there (a user's files, an
+    index predzoo cannot read, a file its index does not list, a link where it writes) is refused."""
+    if not out.exists():
+        out.mkdir(parents=True)
+        return None
+    if not out.is_dir():
+        raise PredzooError(f"--out {out} is a file, not a folder")
+    refuse_links(out, [INDEX, "weights", "cards", STAGING])
+    for sub in ("weights", "cards"):
+        refuse_links(out / sub, ["*"])
+    old = None
+    if (out / INDEX).is_file():
+        try:
+            old = read_zoo(out)
+        except PredzooError as exc:
+            raise PredzooError(
+                f"--out {out} holds a {INDEX} that is not a zoo index ({exc}); pick a new folder"
+            ) from exc
+    listed = {rel for m in (old.models if old else ()) for rel in (m.weights, m.card)}
+    foreign = [
+        f"{sub}/{p.name}"
+        for sub in ("weights", "cards")
+        if (out / sub).is_dir()
+        for p in (out / sub).iterdir()
+        if f"{sub}/{p.name}" not in listed
+    ]
+    foreign += [
+        p.name for p in out.iterdir() if p.name not in (INDEX, "weights", "cards", STAGING, *PACKAGE_FILES)
+    ]
+    if foreign:
+        raise PredzooError(
+            f"--out {out} holds files that are not its zoo's ({sorted(foreign)[0]}, …); pick a new folder"
+        )
+    return old
 
 
 def _ship_one(
@@ -431,6 +484,24 @@ def retrain_command(model: ShippedModel, source: dict[str, Any]) -> tuple[str, l
 ROLES = {"train": "training", "select": "model selection (best epoch)", "test": "test (the figures below)"}
 
 
+def _limits(model: ShippedModel, data: dict[str, Any]) -> list[str]:
+    """What the card says the model is not, by what it was trained on."""
+    tune = (
+        f"`predzoo train --init-from {model.name} --encoder {model.encoder} --decoder {model.decoder}"
+        " --train-cache … --val-cache … --out …`"
+    )
+    if data.get("preset"):
+        return [
+            "- It was not trained on real nuScenes or Argoverse 2: SUMO-town is simulated traffic on SUMO-built"
+            " towns, so its figures are not comparable with the paper's, and it has not seen real drivers. To"
+            f" use it on real data, fine-tune it: {tune}.",
+        ]
+    return [
+        f"- It has seen only `{data.get('dataroot')}`'s `{data.get('train')}` split; its figures hold for"
+        f" `{data.get('test')}` of the same data. To adapt it to other data, fine-tune it: {tune}.",
+    ]
+
+
 def _threads(count: int | None) -> str:
     return "torch's default threads" if not count else f"{count} torch thread" + ("s" if count > 1 else "")
 
@@ -485,8 +556,8 @@ def model_card(model: ShippedModel, source: dict[str, Any], check: dict[str, Any
         f"- Budget `{model.budget}`: {run.schedule_summary()}.",
         f"- Selected epoch: {model.best_epoch} (counting from 0) of {model.epochs}, the lowest {SELECT_METRIC}"
         f" on the model-selection split ({_value(facts.get('best_metric'))}).",
-        f"- Trained on {', '.join(source.get('machines', [])) or 'an unrecorded machine'}, with"
-        f" {_threads(facts.get('threads'))}.",
+        f"- Trained with {_threads(facts.get('threads'))}, on the CPU, by a sweep that ran on"
+        f" {', '.join(source.get('machines', [])) or 'an unrecorded machine'}.",
         "",
         f"## Metrics on `{test.get('split')}`",
         "",
@@ -509,10 +580,7 @@ def model_card(model: ShippedModel, source: dict[str, Any], check: dict[str, Any
         "",
         "## What it is not",
         "",
-        "- It was not trained on real nuScenes or Argoverse 2: SUMO-town is simulated traffic on SUMO-built"
-        " towns, so its figures are not comparable with the paper's, and it has not seen real drivers. To use"
-        f" it on real data, fine-tune it: `predzoo train --init-from {model.name} --train-cache …"
-        " --val-cache … --out …`.",
+        *_limits(model, data),
         "- It is a research baseline, not a component tested for safety.",
         "",
         "## Retrain it",
@@ -533,10 +601,10 @@ def model_card(model: ShippedModel, source: dict[str, Any], check: dict[str, Any
         "",
         "## Check values",
         "",
-        f"CI re-scores shipped models on SUMO-town `{check.get('preset')}` (seed {check.get('seed')})"
-        f" `{check.get('split')}` ({check.get('samples', '?')} targets, tokens digest"
-        f" `{check.get('tokens_digest', '–')}`) and compares every metric with these values at"
-        f" {check.get('tolerance', CHECK_TOLERANCE):g}:",
+        f"Its metrics on SUMO-town `{check.get('preset')}` (seed {check.get('seed')}) `{check.get('split')}`"
+        f" ({check.get('samples', '?')} targets, tokens digest `{check.get('tokens_digest', '–')}`)."
+        f" `predzoo models check {model.name}` re-scores it and compares every metric with these values at"
+        f" {check.get('tolerance', CHECK_TOLERANCE):g}; CI does so for `{check.get('model')}`:",
         "",
         "| metric | value |",
         "|---|---:|",

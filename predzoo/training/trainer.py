@@ -11,6 +11,7 @@ CPU, nccl on CUDA); every rank trains on its shard of each epoch, rank 0 alone v
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -179,7 +180,12 @@ def train(
 
     model = build_model(run)
     if ckpt is None and run.init_from:  # checked before anything is written
-        init_weights(model, run)
+        digest = init_weights(model, run)
+        if run.init_digest and digest != run.init_digest:
+            raise CheckpointError(
+                f"--init-from {run.init_from}: its weights changed since the run began (SHA-256 {digest[:16]}…,"
+                f" the run has {run.init_digest[:16]}…)"
+            )
     elif ckpt is None and model.decoder.learns_priors:  # a resumed run's priors come with its weights
         fit_training_priors(model.decoder, data.train_set, len(data.loader.dataset), run.seed)
     model = model.to(device)
@@ -225,10 +231,10 @@ def train(
     )
 
 
-def init_weights(model: Predictor, run: RunConfig) -> None:
+def init_weights(model: Predictor, run: RunConfig) -> str:
     """Load the weights ``run.init_from`` names into ``model`` (priors included), after checking that
-    every encoder and decoder tensor has the shape this run's model gives it."""
-    ckpt, where = resolve_weights(run.init_from)
+    every encoder and decoder tensor has the shape this run's model gives it; returns their SHA-256."""
+    ckpt, where, digest = resolve_weights(run.init_from)
     changed = weight_differences(model, ckpt["model"])
     if changed:
         raise CheckpointError(
@@ -236,6 +242,15 @@ def init_weights(model: Predictor, run: RunConfig) -> None:
             f" {'; '.join(changed)}"
         )
     load_weights(model, ckpt["model"], where)
+    return digest
+
+
+def check_init_from(run: RunConfig) -> RunConfig:
+    """``run`` with the digest of the weights it starts from, once they are found and fit its model:
+    checked before any simulation or cache (training checks again, at the training cache's horizon)."""
+    if not run.init_from:
+        return run
+    return dataclasses.replace(run, init_digest=init_weights(build_model(run), run))
 
 
 @dataclass

@@ -6,7 +6,7 @@ from a finished leaderboard: ``models.json`` (the index), ``weights/<name>.pt`` 
 of a row, without the optimiser's state) and ``cards/<name>.md`` (the generated model card).
 
 >>> import predzoo
->>> model = predzoo.from_pretrained("gat2-pgp")     # a Predictor in eval mode, on the CPU
+>>> model = predzoo.from_pretrained("suc-pgp")      # a Predictor in eval mode, on the CPU
 >>> [m.name for m in predzoo.shipped_models()]
 
 A model is rebuilt from the encoder and decoder configs written beside its weights, not from today's
@@ -85,6 +85,9 @@ class ShippedModel:
             raise PredzooError(
                 f"{folder / INDEX}: the files of {name} are not weights/{name}.pt and cards/{name}.md"
             )
+        for key in ("metrics", "row_mean", "row_half_width", "check_metrics"):
+            if not _numbers(entry.get(key)):
+                raise PredzooError(f"{folder / INDEX}: the {key} of {name} are not metric names and numbers")
         try:
             return cls(
                 name=str(entry["name"]),
@@ -156,6 +159,14 @@ class Zoo:
         )
 
 
+def _numbers(values: Any) -> bool:
+    """Whether ``values`` maps metric names to numbers (or None, JSON's stand-in for a non-finite one)."""
+    return isinstance(values, dict) and all(
+        isinstance(k, str) and (v is None or (isinstance(v, int | float) and not isinstance(v, bool)))
+        for k, v in values.items()
+    )
+
+
 def zoo_folder() -> Path:
     """The zoo inside the installed package."""
     return Path(str(resources.files("predzoo.zoo")))
@@ -174,8 +185,15 @@ def read_zoo(folder: str | Path | None = None) -> Zoo:
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         found = data.get("format") if isinstance(data, dict) else None
         raise PredzooError(f"{path} is not a zoo index of format {FORMAT} (found format {found!r})")
-    models = tuple(ShippedModel.from_json(e, folder) for e in data.get("models", []))
-    return Zoo(folder, models, dict(data.get("source", {})), dict(data.get("check", {})))
+    entries, source, check = data.get("models", []), data.get("source", {}), data.get("check", {})
+    if not isinstance(entries, list) or not isinstance(source, dict) or not isinstance(check, dict):
+        raise PredzooError(f"{path} is damaged: its models must be a list, its source and check objects")
+    models = tuple(ShippedModel.from_json(e, folder) for e in entries)
+    names = [m.name for m in models]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise PredzooError(f"{path} is damaged: it lists {twice[0]} twice")
+    return Zoo(folder, models, source, check)
 
 
 def shipped_models(folder: str | Path | None = None) -> list[ShippedModel]:
@@ -256,20 +274,21 @@ def from_pretrained(name: str, **decoder_options: Any) -> Predictor:
     return load_shipped(name, decoder_options=decoder_options)[0]
 
 
-def resolve_weights(spec: str) -> tuple[dict[str, Any], str]:
-    """The checkpoint that ``--init-from spec`` names: a shipped model's name, a run folder (its
-    ``best.pt``) or a checkpoint file; and a description of it for messages."""
+def resolve_weights(spec: str) -> tuple[dict[str, Any], str, str]:
+    """The checkpoint that ``--init-from spec`` names, a description of it for messages, and the SHA-256
+    of its file. ``spec`` is a shipped model's name (which wins over a folder of the same name: write
+    ``./NAME`` for the folder), a run folder (its ``best.pt``) or a checkpoint file."""
+    zoo = read_zoo()
+    if spec in zoo.names():
+        entry = zoo.get(spec)
+        return load_entry(entry)[1], f"shipped model {spec}", entry.sha256
     path = Path(spec)
     if path.is_dir():
-        return load_checkpoint(path / "best.pt"), f"{path / 'best.pt'}"
-    if path.suffix == ".pt" or path.is_file():
-        return load_checkpoint(path), str(path)
-    zoo = read_zoo()
-    if spec not in zoo.names():
+        path = path / "best.pt"
+    elif not path.is_file():
         known = zoo.names()
         raise PredzooError(
             f"--init-from {spec}: no shipped model, run folder or checkpoint file of that name"
             f"{did_you_mean(spec, known)} (shipped: {', '.join(known) or 'none'})"
         )
-    _, ckpt = load_entry(zoo.get(spec))
-    return ckpt, f"shipped model {spec}"
+    return load_checkpoint(path), str(path), file_sha256(path)

@@ -530,6 +530,7 @@ def test_ship_writes_one_model_per_finished_row_that_loads_by_name_with_its_figu
 ):
     from predzoo.leaderboard.ship import CheckSplit, check_metrics, ship, split_facts
     from predzoo.pipeline import DataSource
+    from predzoo.zoo import INDEX as INDEX_NAME
     from predzoo.zoo import load_shipped
 
     _, _, out, _ = full
@@ -552,12 +553,48 @@ def test_ship_writes_one_model_per_finished_row_that_loads_by_name_with_its_figu
     again, _ = ship(out, zoo, check)  # shipping again replaces the zoo's own files
     assert [m.sha256 for m in again] == [m.sha256 for m in models]
 
-    mine = tmp_path / "mine"
-    mine.mkdir()
-    (mine / "notes.txt").write_text("mine")
-    with pytest.raises(PredzooError, match="not a zoo"):
-        ship(out, mine, check)
-    assert [p.name for p in mine.iterdir()] == ["notes.txt"]
+    (zoo / "weights" / "mine.pt").write_bytes(b"a user's file")  # a file the index does not list
+    with pytest.raises(PredzooError, match=r"holds files that are not its zoo's \(weights/mine.pt"):
+        ship(out, zoo, check)
+    assert (zoo / "weights" / "mine.pt").read_bytes() == b"a user's file"
+    for name, content in (("notes.txt", "mine"), (INDEX_NAME, '{"mine": true}')):
+        mine = tmp_path / name
+        mine.mkdir()
+        (mine / name).write_text(content)
+        with pytest.raises(PredzooError, match="pick a new folder"):
+            ship(out, mine, check)
+        assert [p.name for p in mine.iterdir()] == [name] and (mine / name).read_text() == content
+
+
+def test_ship_leaves_the_zoo_as_it_was_when_a_row_fails_or_nothing_finished(
+    full, fixture_root, caches, tmp_path, monkeypatch
+):
+    from predzoo.leaderboard import ship as shipping
+    from predzoo.pipeline import DataSource
+
+    _, _, out, _ = full
+    check = shipping.CheckSplit(DataSource(fixture_root, VERSION, *SPLITS), caches["test"], {})
+    zoo = tmp_path / "zoo"
+    shipping.ship(out, zoo, check)
+    before = {p.relative_to(zoo): p.read_bytes() for p in zoo.rglob("*") if p.is_file()}
+
+    def fails(model, seed, split):
+        raise PredzooError("scoring failed")
+
+    monkeypatch.setattr(shipping, "check_metrics", fails)
+    with pytest.raises(PredzooError, match="scoring failed"):
+        shipping.ship(out, zoo, check)
+    assert {p.relative_to(zoo): p.read_bytes() for p in zoo.rglob("*") if p.is_file()} == before
+    monkeypatch.undo()
+
+    empty = tmp_path / "lb"
+    empty.mkdir()
+    data = json.loads((out / "runs.json").read_text())
+    data["runs"] = [{**r, "state": "queued", "metrics": None} for r in data["runs"]]
+    (empty / "runs.json").write_text(json.dumps(data))
+    with pytest.raises(PredzooError, match="nothing to ship"):
+        shipping.ship(empty, zoo, check)
+    assert {p.relative_to(zoo): p.read_bytes() for p in zoo.rglob("*") if p.is_file()} == before
 
 
 def test_the_shipped_seed_is_the_one_nearest_the_median():
