@@ -224,14 +224,19 @@ def weight_differences(model: nn.Module, state: Mapping[str, Any]) -> list[str]:
     return parts
 
 
-def load_weights(model: nn.Module, state: Mapping[str, Any], where: str | Path) -> None:
+def load_weights(
+    model: nn.Module, state: Mapping[str, Any], where: str | Path, mismatch: str | None = None
+) -> None:
     """``model.load_state_dict(state)``, with a one-line error naming ``where`` and what differs when the
-    weights belong to another model (missing or unexpected keys, or the first shape that differs)."""
+    weights belong to another model (missing or unexpected keys, or the first shape that differs).
+
+    :param mismatch: what that error says before the differences (default: that the weights in ``where``
+        belong to another model than its run config builds).
+    """
     parts = weight_differences(model, state)
     if parts:
-        raise CheckpointError(
-            f"the weights in {where} belong to another model than its run config builds: {'; '.join(parts)}"
-        )
+        head = mismatch or f"the weights in {where} belong to another model than its run config builds"
+        raise CheckpointError(f"{head}: {'; '.join(parts)}")
     try:
         model.load_state_dict(state)
     except RuntimeError as exc:  # a value load_state_dict refuses after all (a non-tensor entry)

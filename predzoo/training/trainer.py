@@ -35,7 +35,6 @@ from predzoo.checkpoints import (
     load_weights,
     run_differences,
     save_atomic,
-    weight_differences,
     with_cache_horizon,
 )
 from predzoo.data.batch import NODE_YAW, Batch
@@ -235,13 +234,8 @@ def init_weights(model: Predictor, run: RunConfig) -> str:
     """Load the weights ``run.init_from`` names into ``model`` (priors included), after checking that
     every encoder and decoder tensor has the shape this run's model gives it; returns their SHA-256."""
     ckpt, where, digest = resolve_weights(run.init_from)
-    changed = weight_differences(model, ckpt["model"])
-    if changed:
-        raise CheckpointError(
-            f"--init-from {run.init_from}: the weights of {where} do not fit {run.encoder} + {run.decoder}:"
-            f" {'; '.join(changed)}"
-        )
-    load_weights(model, ckpt["model"], where)
+    mismatch = f"--init-from {run.init_from}: the weights of {where} do not fit {run.encoder} + {run.decoder}"
+    load_weights(model, ckpt["model"], where, mismatch)
     return digest
 
 

@@ -26,7 +26,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from predzoo.checkpoints import load_checkpoint, load_weights, weight_differences
+from predzoo.checkpoints import load_checkpoint, load_weights
 from predzoo.errors import CheckpointError, PredzooError, did_you_mean
 from predzoo.model.encoder import Encoder, EncoderConfig
 from predzoo.model.predictor import Predictor
@@ -256,13 +256,11 @@ def load_entry(
         raise CheckpointError(f"{where}: {path} does not match its SHA-256 in {INDEX} (a damaged file?)")
     ckpt = load_checkpoint(path)
     model = build_architecture(entry.architecture, where, decoder_options)
-    changed = weight_differences(model, ckpt["model"])
-    if changed:
-        raise CheckpointError(
-            f"{where} no longer matches this predzoo's {entry.encoder} + {entry.decoder}:"
-            f" {'; '.join(changed)} (ship it again from its leaderboard, or retrain it: see its card)"
-        )
-    load_weights(model, ckpt["model"], where)
+    mismatch = (
+        f"{where} no longer matches this predzoo's {entry.encoder} + {entry.decoder} (ship it again from its"
+        " leaderboard, or retrain it: see its card)"
+    )
+    load_weights(model, ckpt["model"], where, mismatch)
     return model.eval(), ckpt
 
 
