@@ -98,6 +98,19 @@ def test_evaluate_takes_a_shipped_model_by_name(fixture_caches, capsys):
     assert 0 < metrics["minADE_10"] < 100
 
 
+def test_submit_and_show_take_a_shipped_model_by_name(fixture_caches, tmp_path):
+    name, val = ZOO.models[0].name, str(fixture_caches[1])
+    opts = ["--decoder-option", "eval_samples=50"]
+    out = tmp_path / "submission.json"
+    assert main(["submit", "--model", name, "--cache", val, "--out", str(out), *opts]) == 0
+    assert len(json.loads(out.read_text())) == len(CacheDataset(fixture_caches[1]))
+    assert (
+        main(["show", "--model", name, "--cache", val, "--index", "0", "--out", str(tmp_path / "png"), *opts])
+        == 0
+    )
+    assert (tmp_path / "png" / "sample-0.png").stat().st_size > 0
+
+
 def test_a_wrong_name_is_one_line_with_the_known_names_and_a_did_you_mean(fixture_caches, capsys, tmp_path):
     name = ZOO.models[0].name
     typo = name[:-1]
