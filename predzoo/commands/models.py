@@ -92,12 +92,15 @@ def list_command(args: argparse.Namespace) -> int:
         if data.get("preset")
         else f"{data.get('dataroot')}, split {data.get('train')}"
     )
-    table = Table(title=f"shipped models · trained on {trained} · scored on {data.get('test')}")
-    for col in ("name", "encoder", "decoder", "seed", "budget", "params", *HEADLINE):
+    budgets = sorted({m.budget for m in zoo.models})
+    table = Table(
+        title=f"shipped models · trained on {trained}, budget {', '.join(budgets)} · scored on {data.get('test')}"
+    )
+    for col in ("name", "encoder", "decoder", "seed", "params", *HEADLINE):
         table.add_column(col, justify="right" if col in ("seed", "params", *HEADLINE) else "left")
     for m in zoo.models:
         cells = [_cell(m.metrics.get(k), m.row_mean.get(k), m.row_half_width.get(k)) for k in HEADLINE]
-        table.add_row(m.name, m.encoder, m.decoder, str(m.seed), m.budget, f"{m.parameters:,}", *cells)
+        table.add_row(m.name, m.encoder, m.decoder, str(m.seed), f"{m.parameters:,}", *cells)
     console.print(table)
     console.print(
         "cells: the model's value · its row's mean ± 95 % interval over seeds and scene-clustered targets;"
