@@ -9,6 +9,10 @@ of a row, without the optimiser's state) and ``cards/<name>.md`` (the generated 
 >>> model = predzoo.from_pretrained("suc-pgp")      # a Predictor in eval mode, on the CPU
 >>> [m.name for m in predzoo.shipped_models()]
 
+The loader is ``predzoo.from_pretrained`` rather than a ``Predictor`` classmethod: the model package sits
+below the registry that resolves components by name (``tests/test_layering.py``), so what loads a model by
+name lives above both.
+
 A model is rebuilt from the encoder and decoder configs written beside its weights, not from today's
 presets, so a changed preset cannot silently change a shipped model; a config field or a weight shape
 that this predzoo no longer has is a one-line :class:`~predzoo.errors.CheckpointError` naming the model
