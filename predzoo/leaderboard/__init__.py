@@ -8,9 +8,12 @@ Example::
 
 :mod:`~predzoo.leaderboard.plan` resolves the tables and the distinct runs behind them,
 :mod:`~predzoo.leaderboard.runner` trains each in a worker process (:mod:`~predzoo.leaderboard.worker`),
-:mod:`~predzoo.leaderboard.view` shows them live, and :mod:`~predzoo.leaderboard.report` writes the
-tables, the charts and the paper's findings (:mod:`~predzoo.leaderboard.findings`). ``predzoo
-leaderboard`` (:mod:`predzoo.commands.leaderboard`) is the command line around them.
+:mod:`~predzoo.leaderboard.view` shows them live. :mod:`~predzoo.leaderboard.results` gathers each table
+row's finished seeds, :mod:`~predzoo.leaderboard.tables` renders them and compares each row with the full
+model (:mod:`~predzoo.leaderboard.stats`), and :mod:`~predzoo.leaderboard.report` writes the tables, the
+charts and the paper's findings (:mod:`~predzoo.leaderboard.findings`); :mod:`~predzoo.leaderboard.outputs`
+reads an output folder back and merges shards. ``predzoo leaderboard`` (:mod:`predzoo.commands.leaderboard`)
+is the command line around them.
 """
 
 from __future__ import annotations
@@ -20,8 +23,9 @@ from pathlib import Path
 from rich.console import Console
 
 from predzoo.leaderboard.findings import Finding, findings
+from predzoo.leaderboard.outputs import merge
 from predzoo.leaderboard.plan import DataSpec, Plan, Run, Table, build_plan, parse_shard
-from predzoo.leaderboard.report import merge, write_report
+from predzoo.leaderboard.report import write_report
 from predzoo.leaderboard.runner import Executor, Runner, RunRecord, prepare_caches
 
 __all__ = [

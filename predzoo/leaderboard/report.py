@@ -1,4 +1,4 @@
-"""The leaderboard's report: tables as Markdown and CSV, bar charts, the findings, and ``--merge``.
+"""The leaderboard's report: every table as Markdown and CSV, bar charts, the findings, the runs.
 
 Written into ``--out``::
 
@@ -11,34 +11,32 @@ Written into ``--out``::
     comparisons.json          each row minus the full model, per metric: estimate, interval, verdict
     runs.json                 the plan, every run's record and the command lines (the runner writes it too)
 
-A Markdown cell is ``mean ± h`` over the finished seeds, h the half-width of the 95 % Student-t
-interval (just the mean for one seed), then the paper's value in brackets where the row has one; the
-best value of each column is **bold** (lowest, except the diversity columns, where the highest is). CSV
-carries full precision: ``<metric>`` (mean), ``<metric>_std`` and ``<metric>_ci95`` (blank for one seed)
-and ``<metric>_paper``. Every row is also compared with the full model (``gat2`` + ``pgp``) by the paired
-interval of :mod:`~predzoo.leaderboard.stats` (seeds and paired test targets), and where the paper has both values the verdict says
-whether the paper's sign of the difference holds on this data.
+The rows come from :mod:`~predzoo.leaderboard.results`, their Markdown and CSV and the comparisons with
+the full model from :mod:`~predzoo.leaderboard.tables`; this module lays them out with the findings, the
+convergence of every run and the method paragraph.
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import io
-import json
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from predzoo import __version__
-from predzoo.errors import PredzooError
-from predzoo.evaluation.metrics import summarize
-from predzoo.evaluation.per_target import PER_TARGET, load_per_target
 from predzoo.leaderboard.convergence import FLAT, LAST_SHARE, read_convergence, relative_spread, sweep_time
-from predzoo.leaderboard.findings import Finding, compare, findings
-from predzoo.leaderboard.plan import FULL_MODEL, HIGHER_IS_BETTER, Plan, Row, Table
+from predzoo.leaderboard.findings import Finding, findings
+from predzoo.leaderboard.plan import FULL_MODEL, HIGHER_IS_BETTER, Plan, Table
+from predzoo.leaderboard.results import (
+    RowResult,
+    by_key,
+    choose_decoder,
+    combo_results,
+    combo_targets,
+    fmt_number,
+    table_results,
+)
 from predzoo.leaderboard.runner import (
     DONE,
     ELSEWHERE,
@@ -52,359 +50,12 @@ from predzoo.leaderboard.runner import (
     read_recorded,
     write_runs_json,
 )
-from predzoo.leaderboard.stats import (
-    HOLDS,
-    INCONCLUSIVE,
-    MIN_SEEDS,
-    PAPER_ROUNDING,
-    PerTarget,
-    adjusted_p_values,
-    align_per_target,
-    decidable,
-    holm,
-    paper_claim,
-    row_interval,
-    t_interval,
-    verdict,
-)
-from predzoo.leaderboard.worker import STATUS, read_json, write_json
+from predzoo.leaderboard.stats import MIN_SEEDS, PAPER_ROUNDING
+from predzoo.leaderboard.tables import comparison_markdown, comparisons, csv_table, markdown_table
+from predzoo.leaderboard.worker import write_json
 from predzoo.registry import get_dataset_cls
 from predzoo.run_config import RunConfig
 from predzoo.training.trainer import SELECT_METRIC
-
-DIGITS = 3
-BASELINE_LABEL = "Constant velocity (reference)"
-
-
-@dataclass
-class RowResult:
-    """One table row: the finished seeds' metrics and what became of the others."""
-
-    row: Row
-    metrics: list[dict[str, float]]
-    records: list[RunRecord]
-    baseline: bool = False
-    #: the finished seeds' per-target values, in the order of ``metrics`` (empty: none loaded)
-    per_target: list[PerTarget] = dataclasses.field(default_factory=list)
-
-    def half_width(self, metric: str) -> float | None:
-        """The cell's 95 % half-width over seeds and scene-clustered test targets (over seeds alone where
-        per-target values are missing); None for one seed."""
-        means = [x[metric] for x in self.metrics if metric in x]
-        if len(means) < 2:
-            return None
-        per = self.per_target if len(self.per_target) == len(self.metrics) else [None] * len(self.metrics)
-        (matrix,), clusters = align_per_target([per], [means], metric)
-        if matrix.shape[1] == 1:
-            return t_interval(means)[1]
-        d = row_interval(matrix, clusters)
-        return (d.high - d.low) / 2
-
-    @property
-    def total(self) -> int:
-        return len(self.records)
-
-    @property
-    def failed(self) -> list[RunRecord]:
-        return [r for r in self.records if r.state == FAILED]
-
-    @property
-    def status(self) -> str:
-        if self.baseline:
-            return "reference"
-        done, total = len(self.metrics), self.total
-        if total and done == total:
-            return "done"
-        if self.failed:
-            return "failed" if done == 0 else "partial"
-        if any(r.state == ELSEWHERE for r in self.records) and done == 0:
-            return "other shard"
-        return "not run" if done == 0 else "partial"
-
-    def seeds_cell(self) -> str:
-        if self.baseline:
-            return "–"
-        text = f"{len(self.metrics)}/{self.total}"
-        if self.failed:
-            text += f" · {len(self.failed)} failed"
-        elif self.status in ("not run", "other shard"):
-            text += f" · {self.status}"
-        return text
-
-    def error(self) -> str:
-        return "; ".join(f"seed {r.seed}: {r.error}" for r in self.failed)
-
-
-def by_key(records: Sequence[RunRecord]) -> dict[str, RunRecord]:
-    return {r.key: r for r in records}
-
-
-def combo_targets(plan: Plan, records: Sequence[RunRecord]) -> dict[tuple[str, str], list[PerTarget]]:
-    """(encoder, decoder) → each finished seed's ``per_target.npz`` (``None`` where it has none), as
-    :func:`combo_results` orders them."""
-    recs = by_key(records)
-    out: dict[tuple[str, str], list[PerTarget]] = {}
-    for run in plan.runs:
-        rec = recs.get(run.key)
-        if rec is not None and rec.state == DONE and rec.metrics:
-            per = load_per_target(Path(rec.run_dir) / PER_TARGET) if rec.run_dir else None
-            out.setdefault(run.combo, []).append(per)
-    return out
-
-
-def combo_results(plan: Plan, records: Sequence[RunRecord]) -> dict[tuple[str, str], list[dict[str, float]]]:
-    """(encoder, decoder) → the metrics of each finished seed, in seed order."""
-    recs = by_key(records)
-    out: dict[tuple[str, str], list[dict[str, float]]] = {}
-    for run in plan.runs:
-        rec = recs.get(run.key)
-        if rec is not None and rec.state == DONE and rec.metrics:
-            out.setdefault(run.combo, []).append(rec.metrics)
-    return out
-
-
-def baseline_metrics(plan: Plan, records: Sequence[RunRecord]) -> dict[str, float] | None:
-    """The constant-velocity baseline on the test split (the same for every run: take the first)."""
-    recs = by_key(records)
-    for run in plan.runs:
-        rec = recs.get(run.key)
-        if rec is not None and rec.state == DONE and rec.constant_velocity:
-            return rec.constant_velocity
-    return None
-
-
-@dataclass(frozen=True)
-class Choice:
-    """A row that chooses its decoder on the model-selection split: what it chose, and from what."""
-
-    row: Row
-    chosen: str
-    #: each candidate's mean over finished seeds of its best validation metric (None: none finished)
-    scores: dict[str, float | None]
-
-    def text(self) -> str:
-        parts = ", ".join(
-            f"{d} {v:.{DIGITS}f}" if v is not None else f"{d} –" for d, v in self.scores.items()
-        )
-        return (
-            f"{self.row.label}: `{self.chosen}`, the lowest mean best validation {SELECT_METRIC} on the "
-            f"model-selection split of {parts} (the test split plays no part in the choice)"
-        )
-
-
-def choose_decoder(plan: Plan, row: Row, records: Sequence[RunRecord]) -> Choice:
-    """The candidate of a ``choose`` row whose finished seeds have the lowest mean best validation metric
-    (each run's best epoch on the model-selection split, from its ``log.jsonl``)."""
-    recs = by_key(records)
-    scores: dict[str, float | None] = {}
-    for encoder, decoder in row.candidates:
-        best = []
-        for run in plan.runs_of((encoder, decoder)):
-            rec = recs.get(run.key)
-            if rec is not None and rec.state == DONE and rec.run_dir:
-                conv = read_convergence(rec.run_dir)
-                if conv is not None and math.isfinite(conv.best):
-                    best.append(conv.best)
-        scores[decoder] = sum(best) / len(best) if best else None
-    finished = {d: v for d, v in scores.items() if v is not None}
-    return Choice(row, min(finished, key=finished.__getitem__) if finished else row.decoder, scores)
-
-
-def table_results(
-    plan: Plan,
-    table: Table,
-    records: Sequence[RunRecord],
-    targets: dict[tuple[str, str], list[PerTarget]],
-) -> list[RowResult]:
-    """The table's rows with their finished seeds; ``targets`` is :func:`combo_targets` (loaded once for
-    every table)."""
-    recs = by_key(records)
-    rows = []
-    for row in table.rows:
-        if row.choose:
-            row = dataclasses.replace(row, decoder=choose_decoder(plan, row, records).chosen)
-        mine = [recs[r.key] for r in plan.runs_of(row.combo) if r.key in recs]
-        done = [r for r in mine if r.state == DONE and r.metrics]
-        per = list(targets.get(row.combo, ()))  # the same runs in the same order as ``done``
-        rows.append(RowResult(row, [r.metrics for r in done], mine, per_target=per))
-    if table.baseline:
-        base = baseline_metrics(plan, records)
-        if base is not None:
-            rows.append(RowResult(Row(BASELINE_LABEL, "–", "–"), [base], [], baseline=True))
-    return rows
-
-
-def _fmt(x: float) -> str:
-    return f"{x:.{DIGITS}f}"
-
-
-def _paper(x: float) -> str:
-    """The paper's value as the paper prints it: two decimals (more only where the value has them)."""
-    return f"{x:.2f}" if abs(x * 100 - round(x * 100)) < 1e-9 else f"{x:g}"
-
-
-def best_values(table: Table, rows: Sequence[RowResult]) -> dict[str, str]:
-    """Per column, the displayed mean of the best row (bold wherever a row shows that value)."""
-    best: dict[str, str] = {}
-    for m in table.metrics:
-        values = [
-            float(_fmt(s[m][0]))
-            for r in rows
-            if not r.baseline and r.metrics and (s := summarize({"x": r.metrics})["x"]) and m in s
-        ]
-        if values:
-            best[m] = _fmt(max(values) if m in HIGHER_IS_BETTER else min(values))
-    return best
-
-
-def markdown_table(table: Table, rows: Sequence[RowResult]) -> str:
-    best = best_values(table, rows)
-    header = ["Model", "Encoder", "Decoder", *table.metrics, "Seeds"]
-    lines = [
-        "| " + " | ".join(header) + " |",
-        "|" + "|".join([":---"] * 3 + ["---:"] * len(table.metrics) + [":---"]) + "|",
-    ]
-    for r in rows:
-        stats = summarize({"x": r.metrics})["x"] if r.metrics else None
-        cells = [r.row.label, r.row.encoder, r.row.decoder]
-        for m in table.metrics:
-            if stats is None or m not in stats:
-                cell = "–"
-            else:
-                mean, _, n = stats[m]
-                shown = _fmt(mean)
-                cell = f"**{shown}**" if best.get(m) == shown and not r.baseline else shown
-                if n > 1 and (half := r.half_width(m)) is not None:
-                    cell += f" ± {_fmt(half)}"
-            if m in r.row.paper:
-                cell += f" [{_paper(r.row.paper[m])}]"
-            cells.append(cell)
-        cells.append(r.seeds_cell())
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
-
-
-def csv_table(table: Table, rows: Sequence[RowResult]) -> str:
-    buf = io.StringIO()
-    writer = csv.writer(buf, lineterminator="\n")
-    head = ["table", "label", "encoder", "decoder", "status", "seeds_done", "seeds_total"]
-    for m in table.metrics:
-        head += [m, f"{m}_std", f"{m}_ci95", f"{m}_paper"]
-    writer.writerow([*head, "error"])
-    for r in rows:
-        stats = summarize({"x": r.metrics})["x"] if r.metrics else None
-        line: list[Any] = [
-            table.name,
-            r.row.label,
-            r.row.encoder,
-            r.row.decoder,
-            r.status,
-            len(r.metrics),
-            r.total,
-        ]
-        for m in table.metrics:
-            mean, std, n = stats[m] if stats and m in stats else (None, None, 0)
-            half = r.half_width(m) if n > 1 else None
-            line += [
-                repr(mean) if mean is not None else "",
-                repr(std) if n > 1 else "",
-                repr(half) if half is not None else "",
-                repr(r.row.paper[m]) if m in r.row.paper else "",
-            ]
-        writer.writerow([*line, r.error()])
-    return buf.getvalue()
-
-
-#: how a difference cell marks the verdict on the paper's sign
-MARKS = {HOLDS: "✓", "contradicted": "✗", INCONCLUSIVE: "?"}
-
-
-def comparisons(
-    table: Table,
-    rows: Sequence[RowResult],
-    results: dict[tuple[str, str], list[dict[str, float]]],
-    targets: dict[tuple[str, str], list[PerTarget]],
-) -> list[dict[str, Any]]:
-    """Each measured row minus the full model (:data:`~predzoo.leaderboard.plan.FULL_MODEL`), per metric.
-
-    Per metric: the estimate and unadjusted 95 % interval
-    (:func:`~predzoo.leaderboard.stats.paired_interval`, seeds and scene-clustered paired targets), its
-    design effect, the seeds, targets and scenes it used, the paper's difference, and, where that
-    difference is a claim (:func:`~predzoo.leaderboard.stats.paper_claim`), the Holm-adjusted interval
-    over the table's claims and the verdict on the paper's sign from it.
-    """
-    full = next((r for r in rows if not r.baseline and r.row.combo == FULL_MODEL and r.metrics), None)
-    if full is None:
-        return []
-    out, claimed = [], []
-    for r in rows:
-        if r.baseline or not r.metrics or r.row.combo == FULL_MODEL:
-            continue
-        cells: dict[str, Any] = {}
-        for m in table.metrics:
-            if not any(m in x for x in r.metrics) or not any(m in x for x in full.metrics):
-                continue
-            d = compare(results, targets, r.row.combo, FULL_MODEL, m)
-            p_row, p_full = r.row.paper.get(m), full.row.paper.get(m)
-            paper = None if p_row is None or p_full is None else p_row - p_full
-            estimate, low, high = d.bounds()
-            cells[m] = {
-                "estimate": estimate,
-                "low": low,
-                "high": high,
-                "seeds": list(d.seeds),
-                "targets": d.targets,
-                "scenes": d.clusters,
-                "dropped": d.dropped,
-                "design_effect": d.design_effect if math.isfinite(d.design_effect) else None,
-                "p": d.p_value(),
-                "paper": paper,
-                "claim": paper_claim(paper) != 0,
-                "verdict": None,
-            }
-            if expected := paper_claim(paper):
-                claimed.append((cells[m], d, expected))
-        out.append(
-            {"label": r.row.label, "encoder": r.row.encoder, "decoder": r.row.decoder, "metrics": cells}
-        )
-    adjusted = holm([d for _, d, _ in claimed])
-    for (cell, raw, expected), adj, p_adj in zip(
-        claimed, adjusted, adjusted_p_values([d for _, d, _ in claimed]), strict=True
-    ):
-        _, low, high = adj.bounds()
-        cell.update(
-            adjusted_low=low,
-            adjusted_high=high,
-            adjusted_level=adj.level,
-            p_adjusted=p_adj,
-            family=sum(decidable(d) for _, d, _ in claimed),
-            raw_verdict=verdict(raw, expected),
-            verdict=verdict(adj, expected),
-        )
-    return out
-
-
-def comparison_markdown(table: Table, comps: Sequence[dict[str, Any]]) -> str:
-    header = ["Model", *table.metrics]
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join([":---"] + ["---:"] * len(table.metrics)) + "|"]
-    for c in comps:
-        cells = [c["label"]]
-        for m in table.metrics:
-            x = c["metrics"].get(m)
-            if x is None or x["estimate"] is None:
-                cells.append("–")
-                continue
-            low, high = (x["adjusted_low"], x["adjusted_high"]) if x["verdict"] else (x["low"], x["high"])
-            cell = f"{x['estimate']:+.{DIGITS}f} " + (
-                "[no interval]" if low is None or high is None else f"[{low:+.{DIGITS}f}, {high:+.{DIGITS}f}]"
-            )
-            if x["verdict"]:
-                cell += f" {MARKS[x['verdict']]} ({x['paper']:+.2f})"
-            elif x["paper"] is not None:
-                cell += f" · ({x['paper']:+.2f})"
-            cells.append(cell)
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
 
 
 def _seconds(s: float | None) -> str:
@@ -688,7 +339,7 @@ def convergence_section(
         flat = f"{sum(c.flat for c in convs)}/{len(gains)}" if gains else "–"
         apart = relative_spread([c.best for c in convs])
         spread = "–" if apart is None else f"{apart:.1%}"
-        lines.append(f"| {enc} + {dec} | {epochs} | {_fmt(best)} | {gain} | {flat} | {spread} |")
+        lines.append(f"| {enc} + {dec} | {epochs} | {fmt_number(best)} | {gain} | {flat} | {spread} |")
     lines.append("")
     if not plots:
         return lines
@@ -817,65 +468,3 @@ def intervals_section(found: Sequence[Finding], scenes: int = 0) -> list[str]:
 
 def _finding_line(f: Finding) -> str:
     return f"- **{f.status}** — {f.claim}: {f.detail}"
-
-
-# ------------------------------------------------------------------------------------------ merge
-
-#: when shards disagree about a run, the most advanced state wins
-_RANK = {DONE: 0, FAILED: 1, INTERRUPTED: 2, EVALUATING: 3, TRAINING: 4, QUEUED: 5, ELSEWHERE: 6}
-
-
-def load_output(path: Path) -> tuple[Plan, list[RunRecord], list[str]]:
-    """The plan, records and shard labels of one leaderboard output folder."""
-    path = Path(path)
-    try:
-        data = json.loads((path / RUNS_JSON).read_text())
-    except FileNotFoundError:
-        raise PredzooError(f"{path} has no {RUNS_JSON}: not a predzoo leaderboard output") from None
-    except ValueError as exc:
-        raise PredzooError(f"{path / RUNS_JSON} cannot be read: {exc}") from None
-    return (
-        Plan.from_json(data["plan"]),
-        [RunRecord.from_json(r) for r in data["runs"]],
-        list(data.get("shards", [])),
-    )
-
-
-def merge(dirs: Sequence[Path]) -> tuple[Plan, list[RunRecord], list[str]]:
-    """Join shard outputs of one leaderboard: the same plan, each run taken from the shard that ran it."""
-    if not dirs:
-        raise PredzooError("--merge needs at least one leaderboard output folder")
-    plan, records, shards = load_output(dirs[0])
-    ident = plan.identity()
-    found_in(dirs[0], records)
-    merged = {r.key: r for r in records}
-    for d in dirs[1:]:
-        other, recs, more = load_output(d)
-        found_in(d, recs)
-        theirs = other.identity()
-        if theirs != ident:
-            differ = ", ".join(k for k in ident if ident[k] != theirs[k])
-            raise PredzooError(
-                f"{d} comes from another leaderboard than {dirs[0]} (differing: {differ}); "
-                "merge only shards of one command line"
-            )
-        for r in recs:
-            mine = merged.get(r.key)
-            if mine is None or _RANK.get(r.state, 9) < _RANK.get(mine.state, 9):
-                merged[r.key] = r
-        shards += [s for s in more if s not in shards]
-    ordered = [merged[r.key] for r in plan.runs if r.key in merged]
-    return plan, ordered, shards
-
-
-def found_in(folder: Path, records: Sequence[RunRecord]) -> None:
-    """Point each record's ``run_dir`` at its folder under ``folder`` where it is there, so a shard
-    output copied off the cluster still gives the merge its ``per_target.npz``; its worker time and
-    attempts then come from the run's own ``status.json``, as the wall time's spans do."""
-    for r in records:
-        here = Path(folder) / "runs" / r.folder
-        if here.is_dir():
-            r.run_dir = str(here.resolve())
-            status = read_json(here / STATUS)
-            if status is not None and isinstance(status.get("wall_s"), int | float):
-                r.update_from_status(status)

@@ -16,8 +16,8 @@ from pathlib import Path
 
 from predzoo.checkpoints import BEST
 from predzoo.errors import PredzooError
+from predzoo.leaderboard.outputs import found_in, load_output
 from predzoo.leaderboard.plan import Plan
-from predzoo.leaderboard.report import found_in, load_output
 from predzoo.leaderboard.runner import DONE, RunRecord, prepare_caches
 from predzoo.leaderboard.worker import METRICS, read_json
 

@@ -32,8 +32,9 @@ from predzoo.data.manifest import read_manifest
 from predzoo.errors import PredzooError
 from predzoo.evaluation.metrics import json_metrics
 from predzoo.files import refuse_links
+from predzoo.leaderboard.outputs import found_in, load_output
 from predzoo.leaderboard.plan import Plan, presets_from_text
-from predzoo.leaderboard.report import RowResult, combo_targets, found_in, load_output, table_results
+from predzoo.leaderboard.results import RowResult, combo_targets, table_results
 from predzoo.leaderboard.worker import read_json
 from predzoo.model.predictor import Predictor
 from predzoo.pipeline import SUMO_VERSION, DataSource, ensure_cache, scoring_maps, sumo_town
