@@ -9,21 +9,11 @@ from pathlib import Path
 
 from predzoo.errors import PredzooError
 from predzoo.leaderboard.plan import Plan
-from predzoo.leaderboard.runner import (
-    DONE,
-    ELSEWHERE,
-    EVALUATING,
-    FAILED,
-    INTERRUPTED,
-    QUEUED,
-    RUNS_JSON,
-    TRAINING,
-    RunRecord,
-)
+from predzoo.leaderboard.runner import RUNS_JSON, STATES, RunRecord
 from predzoo.leaderboard.worker import STATUS, read_json
 
 #: when shards disagree about a run, the most advanced state wins
-_RANK = {DONE: 0, FAILED: 1, INTERRUPTED: 2, EVALUATING: 3, TRAINING: 4, QUEUED: 5, ELSEWHERE: 6}
+_RANK = {state: i for i, state in enumerate(STATES)}
 
 
 def load_output(path: Path) -> tuple[Plan, list[RunRecord], list[str]]:

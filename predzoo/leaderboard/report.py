@@ -39,14 +39,11 @@ from predzoo.leaderboard.results import (
 )
 from predzoo.leaderboard.runner import (
     DONE,
-    ELSEWHERE,
-    EVALUATING,
     FAILED,
-    INTERRUPTED,
-    QUEUED,
     RUNS_JSON,
-    TRAINING,
+    STATES,
     RunRecord,
+    hms,
     read_recorded,
     write_runs_json,
 )
@@ -56,14 +53,6 @@ from predzoo.leaderboard.worker import write_json
 from predzoo.registry import get_dataset_cls
 from predzoo.run_config import RunConfig
 from predzoo.training.trainer import SELECT_METRIC
-
-
-def _seconds(s: float | None) -> str:
-    if s is None:
-        return "–"
-    m, sec = divmod(round(s), 60)
-    h, m = divmod(m, 60)
-    return f"{h}:{m:02d}:{sec:02d}" if h else f"{m}:{sec:02d}"
 
 
 def _settings(plan: Plan, shards: Sequence[str]) -> list[str]:
@@ -237,18 +226,17 @@ def _sweep_lines(records: Sequence[RunRecord], commands: list[str], machines: li
     counts: dict[str, int] = {}
     for r in records:
         counts[r.state] = counts.get(r.state, 0) + 1
-    order = (DONE, FAILED, INTERRUPTED, TRAINING, EVALUATING, QUEUED, ELSEWHERE)
     reused = sum(1 for r in records if r.state == DONE and r.reused)
     total = sum(r.wall_s or 0.0 for r in records)
     clock = sweep_time([r.run_dir for r in records if r.run_dir])
     parts = [
-        f"- runs: {', '.join(f'{counts[s]} {s}' for s in order if counts.get(s))}"
+        f"- runs: {', '.join(f'{counts[s]} {s}' for s in STATES if counts.get(s))}"
         + (f" ({reused} finished earlier, reused)" if reused else "")
-        + f"; worker time {_seconds(total)}",
+        + f"; worker time {hms(total)}",
     ]
     if clock is not None:
         parts.append(
-            f"- wall time: {_seconds(clock.wall_s)} with at least one run training, over every sitting "
+            f"- wall time: {hms(clock.wall_s)} with at least one run training, over every sitting "
             f"of the sweep ({clock.runs} of {len(records)} runs timed)"
         )
     for name, items, shown in (("command", commands, "`{}`"), ("machine", machines, "{}")):
@@ -286,7 +274,7 @@ def _runs_table(records: Sequence[RunRecord], out: Path) -> list[str]:
     for r in records:
         folder = f"`{_shown(r.run_dir, out)}`" if r.run_dir else "–"
         lines.append(
-            f"| {r.name} | {r.state}{' (earlier)' if r.reused else ''} | {_seconds(r.wall_s)} | {r.attempts} "
+            f"| {r.name} | {r.state}{' (earlier)' if r.reused else ''} | {hms(r.wall_s)} | {r.attempts} "
             f"| {r.digest or '–'} | {folder} |"
         )
     return lines

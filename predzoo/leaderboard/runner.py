@@ -40,6 +40,18 @@ REGISTRY = "registry.toml"
 #: record states, in the order a run goes through them
 QUEUED, TRAINING, EVALUATING, DONE, FAILED = "queued", "training", "evaluating", "done", "failed"
 INTERRUPTED, ELSEWHERE = "interrupted", "other shard"
+#: the same, the most advanced first: a merge of shards keeps the most advanced record of a run, and the
+#: report and the live view count them in this order
+STATES = (DONE, FAILED, INTERRUPTED, EVALUATING, TRAINING, QUEUED, ELSEWHERE)
+
+
+def hms(seconds: float | None, missing: str = "–") -> str:
+    """A duration as ``H:MM:SS`` (``M:SS`` under an hour), as the report and the live view print it."""
+    if seconds is None:
+        return missing
+    m, sec = divmod(round(seconds), 60)
+    h, m = divmod(m, 60)
+    return f"{h}:{m:02d}:{sec:02d}" if h else f"{m}:{sec:02d}"
 
 
 @dataclass

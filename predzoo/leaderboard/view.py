@@ -22,8 +22,10 @@ from predzoo.leaderboard.runner import (
     FAILED,
     INTERRUPTED,
     QUEUED,
+    STATES,
     TRAINING,
     RunRecord,
+    hms,
 )
 
 STYLES = {
@@ -35,14 +37,6 @@ STYLES = {
     INTERRUPTED: "magenta",
     ELSEWHERE: "dim",
 }
-
-
-def _seconds(s: float | None) -> str:
-    if s is None:
-        return ""
-    m, s = divmod(int(s), 60)
-    h, m = divmod(m, 60)
-    return f"{h}:{m:02d}:{s:02d}" if h else f"{m}:{s:02d}"
 
 
 def describe(rec: RunRecord) -> tuple[str, str, str]:
@@ -113,7 +107,7 @@ class LeaderboardView:
             self._seen[rec.key] = state
         if rec.state in (QUEUED, ELSEWHERE):
             return
-        line = Text(f"[{_seconds(time.time() - self.t0)}] {rec.name}: ")
+        line = Text(f"[{hms(time.time() - self.t0)}] {rec.name}: ")
         line.append(state, style=STYLES.get(rec.state, ""))
         extra = " · ".join(x for x in (where, value) if x)
         if extra:
@@ -124,8 +118,7 @@ class LeaderboardView:
         counts: dict[str, int] = {}
         for r in self.records:
             counts[r.state] = counts.get(r.state, 0) + 1
-        order = (DONE, FAILED, TRAINING, EVALUATING, QUEUED, INTERRUPTED, ELSEWHERE)
-        return " · ".join(f"{counts[s]} {s}" for s in order if counts.get(s))
+        return " · ".join(f"{counts[s]} {s}" for s in STATES if counts.get(s))
 
     def render(self) -> Group:
         table = Table(title="predzoo leaderboard", title_justify="left", expand=False)
@@ -143,8 +136,8 @@ class LeaderboardView:
                 continue
             state, where, value = describe(rec)
             if rec.state in (TRAINING, EVALUATING) and rec.started:
-                t = _seconds(now - rec.started)
+                t = hms(now - rec.started)
             else:
-                t = _seconds(rec.wall_s)
+                t = hms(rec.wall_s, missing="")
             table.add_row(rec.name, Text(state, style=STYLES.get(rec.state, "")), where, value, t)
-        return Group(table, Text(f"{self.summary()} · elapsed {_seconds(now - self.t0)}", style="bold"))
+        return Group(table, Text(f"{self.summary()} · elapsed {hms(now - self.t0)}", style="bold"))

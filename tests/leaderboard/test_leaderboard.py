@@ -947,7 +947,7 @@ def test_live_view_shows_each_state(data, registry, env):
     assert "epoch 2/3 · step 4/9" in text and "loss 2.500" in text
     assert "minADE_10 1.234" in text and "1:01" in text and "evaluating" in text and "queued" in text
     assert "unknown decoder 'nosuch'" in text
-    assert "1 done · 1 failed · 1 training · 1 evaluating · 1 queued" in text
+    assert "1 done · 1 failed · 1 evaluating · 1 training · 1 queued" in text
 
 
 # ------------------------------------------------------------------------------------------ Ray
