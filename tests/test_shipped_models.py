@@ -18,12 +18,12 @@ from predzoo.cli import main
 from predzoo.data.batch import collate
 from predzoo.data.dataset import CacheDataset
 from predzoo.errors import CheckpointError, PredzooError
-from predzoo.leaderboard import ship as shipping
-from predzoo.leaderboard.ship import (
+from predzoo.leaderboard import zoo_check
+from predzoo.leaderboard.ship import median_seed
+from predzoo.leaderboard.zoo_check import (
     CHECK_TOLERANCE,
     CheckSplit,
     check_split,
-    median_seed,
     metric_changes,
     recheck,
 )
@@ -321,7 +321,7 @@ def test_the_check_compares_at_the_code_s_tolerance_whatever_the_index_says(zoo_
     (zoo_copy / INDEX).write_text(json.dumps(index))
     entry = read_zoo(zoo_copy).get(ZOO.check["model"])
     moved = {**entry.check_metrics, "minADE_10": entry.check_metrics["minADE_10"] + 10 * CHECK_TOLERANCE}
-    monkeypatch.setattr(shipping, "check_metrics", lambda model, seed, check: moved)
+    monkeypatch.setattr(zoo_check, "check_metrics", lambda model, seed, check: moved)
     split = CheckSplit(None, Path("unused"), dict(ZOO.check))  # type: ignore[arg-type]
     changes = recheck(entry.name, split, zoo_copy)
     assert len(changes) == 1 and changes[0].startswith("minADE_10: stored")

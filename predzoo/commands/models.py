@@ -122,7 +122,7 @@ def card_command(args: argparse.Namespace) -> int:
 def check_command(args: argparse.Namespace) -> int:
     """Re-score models on the check split; exit 1 with each moved metric where any moved."""
     from predzoo.commands.data import progress_bar, synth_progress
-    from predzoo.leaderboard.ship import CHECK_TOLERANCE, check_split, recheck
+    from predzoo.leaderboard.zoo_check import CHECK_TOLERANCE, check_split, recheck
     from predzoo.zoo import read_zoo
 
     zoo = read_zoo(args.zoo)
@@ -152,7 +152,8 @@ def check_command(args: argparse.Namespace) -> int:
 
 def ship_command(args: argparse.Namespace) -> int:
     from predzoo.commands.data import progress_bar, synth_progress
-    from predzoo.leaderboard.ship import CheckSplit, check_split, ship
+    from predzoo.leaderboard.ship import ship
+    from predzoo.leaderboard.zoo_check import CheckSplit, check_split
 
     out = args.out
     with progress_bar() as bar:

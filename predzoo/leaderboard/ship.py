@@ -2,10 +2,10 @@
 
 ``predzoo models ship --from LEADERBOARD`` writes a zoo folder (:mod:`predzoo.zoo`; by default the one
 the package ships): for every row whose seeds all finished, the seed whose test ``minADE_10`` is nearest
-the row's median, its ``best.pt`` without the optimiser's state, its card, and its metrics on a small
-fixed split (the SUMO-town ``tiny`` preset's ``val``, simulated deterministically), which
-:func:`recheck` compares at :data:`CHECK_TOLERANCE` so that a change anywhere between the data and the
-metrics that moves a number is seen.
+the row's median, its ``best.pt`` without the optimiser's state, its card
+(:mod:`~predzoo.leaderboard.model_card`), and its metrics on the check split
+(:mod:`~predzoo.leaderboard.zoo_check`). It stages the zoo beside the target and moves it into place, and
+never deletes or overwrites a file it did not write.
 """
 
 from __future__ import annotations
@@ -15,7 +15,6 @@ import dataclasses
 import json
 import math
 import os
-import shlex
 import shutil
 import statistics
 from collections.abc import Callable, Sequence
@@ -27,19 +26,24 @@ import torch
 
 from predzoo import __version__
 from predzoo.checkpoints import BEST, load_checkpoint, save_atomic
-from predzoo.data.adapter import DEFAULT_DATASET
-from predzoo.data.manifest import read_manifest
 from predzoo.errors import PredzooError
-from predzoo.evaluation.metrics import json_metrics
 from predzoo.files import refuse_links
+from predzoo.leaderboard.model_card import model_card
 from predzoo.leaderboard.outputs import found_in, load_output
 from predzoo.leaderboard.plan import Plan, presets_from_text
 from predzoo.leaderboard.results import RowResult, combo_targets, table_results
 from predzoo.leaderboard.worker import read_json
+from predzoo.leaderboard.zoo_check import (
+    CHECK_MODEL,
+    CHECK_TOLERANCE,
+    CheckSplit,
+    as_number,
+    check_metrics,
+    finite,
+    split_facts,
+)
 from predzoo.model.predictor import Predictor
-from predzoo.pipeline import SUMO_VERSION, DataSource, ensure_cache, scoring_maps, sumo_town
 from predzoo.run_config import RunConfig
-from predzoo.training.budgets import budget
 from predzoo.training.trainer import SELECT_METRIC
 from predzoo.zoo import (
     FORMAT,
@@ -48,17 +52,11 @@ from predzoo.zoo import (
     ShippedModel,
     Zoo,
     file_sha256,
-    is_number,
     load_entry,
-    load_shipped,
     model_files,
     read_zoo,
 )
 
-#: the split every shipped model is re-scored on: small, and made the same way on every machine
-CHECK_PRESET, CHECK_SEED = "tiny", 0
-#: how far a re-scored metric may move from its stored value before the check fails
-CHECK_TOLERANCE = 1e-6
 #: the metric whose row median picks the shipped seed
 MEDIAN_METRIC = SELECT_METRIC
 #: the checkpoint fields a shipped model keeps (the optimiser's and scheduler's state and the history stay)
@@ -72,106 +70,11 @@ KEPT = (
     "model_description",
     "predzoo_version",
 )
-#: the model CI re-scores, where the zoo has it (else its first): the paper's full model
-CHECK_MODEL = "gat2-pgp"
 #: where ``ship`` stages a zoo before moving it into place, the file that marks that folder as predzoo's,
 #: and the files of the package's own zoo folder
 STAGING, STAGING_MARK, PACKAGE_FILES = ".ship", "predzoo-staging", ("__init__.py", "__pycache__")
 #: the zoo's folders of model files
 FILE_DIRS = ("weights", "cards")
-
-
-@dataclass(frozen=True)
-class CheckSplit:
-    """A small split, its dataroot (for the map metrics) and its prepared cache."""
-
-    source: DataSource
-    cache: Path
-    #: how it was made, for the index: preset, seed, split, samples, digests
-    description: dict[str, Any]
-
-
-def check_split(
-    workers: int = 2,
-    progress: Callable[[str, float], None] | None = None,
-    dataroot: str | Path | None = None,
-) -> CheckSplit:
-    """The SUMO-town ``tiny`` preset's ``val``, cached under ``$PREDZOO_HOME``; simulated there on first
-    use unless ``dataroot`` is that preset's seed-0 dataroot already."""
-    if dataroot is not None:
-        source = DataSource(Path(dataroot), SUMO_VERSION)
-    else:
-        source = sumo_town(CHECK_PRESET, CHECK_SEED, progress)
-    cache = ensure_cache(source, source.test, workers=workers)
-    description = {"preset": CHECK_PRESET, "seed": CHECK_SEED, "split": source.test, **split_facts(cache)}
-    return CheckSplit(source, cache, description)
-
-
-def split_facts(cache: str | Path) -> dict[str, Any]:
-    """Samples and digests of a prepared cache, from its manifest (empty where it is not there)."""
-    try:
-        manifest = read_manifest(cache)
-    except PredzooError:
-        manifest = None
-    if not manifest:
-        return {}
-    key = manifest["key"]
-    return {
-        "samples": sum(int(s.get("samples", 0)) for s in manifest["shards"].values()),
-        "tokens_digest": key.get("tokens_digest"),
-        "scene_config_digest": key.get("config_digest"),
-    }
-
-
-def check_metrics(model: Predictor, seed: int, check: CheckSplit) -> dict[str, float | None]:
-    """``model``'s metrics on the check split, by the scoring loop of ``run`` and ``evaluate``."""
-    from predzoo.data.dataset import CacheDataset
-    from predzoo.evaluation.scoring import score
-
-    dataset = CacheDataset(check.cache)
-    adapter, maps = scoring_maps(check.source, dataset.config)
-    return json_metrics(score(model, dataset, seed, adapter=adapter, maps=maps, baseline=False).metrics)
-
-
-def metric_changes(
-    stored: dict[str, float | None], now: dict[str, float | None], tolerance: float = CHECK_TOLERANCE
-) -> list[str]:
-    """Each metric that moved more than ``tolerance``, appeared, vanished or is not finite now, with
-    both values: a NaN (JSON's None) never passes, not even beside a stored NaN."""
-    out = []
-    for name in sorted(set(stored) | set(now)):
-        a, b = stored.get(name, "absent"), now.get(name, "absent")
-        if not _finite(b):
-            out.append(f"{name}: stored {a!r}, now {b!r} (not a finite number)")
-        elif isinstance(a, float | int) and isinstance(b, float | int):
-            if abs(a - b) > tolerance:
-                out.append(f"{name}: stored {a!r}, now {b!r} (moved {b - a:+.3g})")
-        else:
-            out.append(f"{name}: stored {a!r}, now {b!r}")
-    return out
-
-
-def _finite(value: Any) -> bool:
-    return is_number(value) and math.isfinite(value)
-
-
-def _number(value: Any) -> float:
-    """A stored metric as a float: None (how JSON keeps a NaN) and anything not a number are NaN."""
-    return float(value) if _finite(value) else math.nan
-
-
-def recheck(name: str, check: CheckSplit, folder: str | Path | None = None) -> list[str]:
-    """Re-score the shipped model ``name`` on ``check`` and say which stored check values moved, at
-    :data:`CHECK_TOLERANCE` (never a looser one an index states)."""
-    zoo = read_zoo(folder)
-    entry = zoo.get(name)
-    model, _ = load_shipped(name, folder)
-    data = [
-        f"check split {k}: stored {zoo.check.get(k)!r}, now {check.description.get(k)!r} (its data changed)"
-        for k in ("samples", "tokens_digest", "scene_config_digest")
-        if zoo.check.get(k) != check.description.get(k)
-    ]
-    return data + metric_changes(entry.check_metrics, check_metrics(model, entry.seed, check))
 
 
 def median_seed(values: dict[int, float]) -> int | None:
@@ -256,7 +159,7 @@ def ship(
             if on_model is not None:
                 on_model(name)
             done = [r for r in cand.result.records if r.metrics]
-            seed = median_seed({r.seed: _number(r.metrics.get(MEDIAN_METRIC)) for r in done})
+            seed = median_seed({r.seed: as_number(r.metrics.get(MEDIAN_METRIC)) for r in done})
             if seed is None:
                 left.append(f"{name}: no seed has a finite test {MEDIAN_METRIC}")
                 continue
@@ -429,7 +332,7 @@ def _ship_one(
             "test": {"split": plan.data.test, "samples": metrics.get("samples"), "scenes": _scenes(res)},
             "splits": _splits(run_dir),
             "threads": (read_json(run_dir / "spec.json") or {}).get("threads"),
-            "best_metric": float(ckpt["best_metric"]) if _finite(ckpt.get("best_metric")) else None,
+            "best_metric": float(ckpt["best_metric"]) if finite(ckpt.get("best_metric")) else None,
             "from_run": run_dir.name,
         },
     }
@@ -439,7 +342,7 @@ def _ship_one(
             f"{name}: the shipped model is not the one {run_dir / BEST} describes (configs or weights differ)"
         )
     entry["check_metrics"] = check_metrics(shipped_model, seed, check)
-    bad = [k for k, v in entry["check_metrics"].items() if not _finite(v)]
+    bad = [k for k, v in entry["check_metrics"].items() if not finite(v)]
     if bad:
         raise PredzooError(
             f"{name}: its {bad[0]} on the check split is not finite; such a model is not shipped"
@@ -466,14 +369,6 @@ def synth_facts(dataroot: Path) -> dict[str, Any]:
     return {k: stamp[k] for k in keep if k in stamp}
 
 
-def _synth_line(synth: dict[str, Any]) -> str:
-    if "seed" not in synth:
-        return ""
-    counts = synth.get("counts", {})
-    scenes = ", ".join(f"{v.get('scenes')} `{k}`" for k, v in counts.items() if isinstance(v, dict))
-    return f", seed {synth['seed']}" + (f" (scenes: {scenes})" if scenes else "")
-
-
 def _description(presets: dict[str, Any], name: str) -> str:
     return presets[name].description if name in presets else ""
 
@@ -481,7 +376,7 @@ def _description(presets: dict[str, Any], name: str) -> str:
 def _row_means(res: RowResult) -> dict[str, float | None]:
     """The mean of each metric over the row's seeds; None where a seed's value is not finite."""
     keys = [k for k in res.metrics[0] if all(k in m for m in res.metrics)]
-    means = {k: sum(_number(m[k]) for m in res.metrics) / len(res.metrics) for k in keys}
+    means = {k: sum(as_number(m[k]) for m in res.metrics) / len(res.metrics) for k in keys}
     return {k: v if math.isfinite(v) else None for k, v in means.items()}
 
 
@@ -500,186 +395,3 @@ def _splits(run_dir: Path) -> dict[str, dict[str, Any]]:
     for role in ("train", "select", "test"):
         out[role] = {"split": data.get(role), **split_facts(caches[role])} if role in caches else {}
     return out
-
-
-# ------------------------------------------------------------------------------------------ cards
-
-
-def retrain_command(model: ShippedModel, source: dict[str, Any]) -> tuple[str, list[str]]:
-    """The command line that trains ``model`` again, and the run fields it cannot set (where any)."""
-    data = source.get("data", {})
-    run = RunConfig.from_dict(model.run)
-    flags = ["predzoo", "run", "--encoder", model.encoder, "--decoder", model.decoder]
-    flags += ["--budget", model.budget, "--seed", str(model.seed)]
-    if data.get("preset"):
-        flags += ["--preset", data["preset"]]
-    else:
-        flags += ["--dataroot", data.get("dataroot", "DATAROOT")]
-        flags += ["--version", data["version"]] if data.get("version") else []
-        flags += ["--splits", ",".join(data.get(k, "") for k in ("train", "select", "test"))]
-    flags += ["--dataset", data.get("dataset", DEFAULT_DATASET)]
-    planned = RunConfig.from_dict(
-        {"encoder": model.encoder, "decoder": model.decoder, "seed": model.seed, **budget(model.budget)}
-    ).to_dict()
-    flag_of = {
-        "pretrain_epochs": "--pretrain-epochs",
-        "finetune_epochs": "--finetune-epochs",
-        "patience": "--patience",
-        "batch_size": "--batch-size",
-        "lr": "--lr",
-        "optimizer": "--optimizer",
-        "lr_schedule": "--lr-schedule",
-        "lr_step_epochs": "--lr-step-epochs",
-        "train_samples": "--train-samples",
-        "eval_samples": "--eval-samples",
-        "init_from": "--init-from",
-    }
-    unset = []
-    for k, v in run.to_dict().items():
-        if k in ("num_workers", "future_steps") or planned.get(k) == v:
-            continue
-        if k in flag_of:
-            flags += [flag_of[k], str(v)]
-        else:
-            unset.append(k)
-    threads = model.facts.get("threads")
-    line = shlex.join(flags)
-    return (f"OMP_NUM_THREADS={threads} {line}" if threads else line), unset
-
-
-#: the roles of a run's three splits, as a card names them
-ROLES = {"train": "training", "select": "model selection (best epoch)", "test": "test (the figures below)"}
-
-
-def _limits(model: ShippedModel, data: dict[str, Any]) -> list[str]:
-    """What the card says the model is not, by what it was trained on."""
-    tune = (
-        f"`predzoo train --init-from {model.name} --encoder {model.encoder} --decoder {model.decoder}"
-        " --train-cache … --val-cache … --out …`"
-    )
-    if data.get("preset"):
-        return [
-            "- It was not trained on real nuScenes or Argoverse 2: SUMO-town is simulated traffic on SUMO-built"
-            " towns, so its figures are not comparable with the paper's, and it has not seen real drivers. To"
-            f" use it on real data, fine-tune it: {tune}.",
-        ]
-    return [
-        f"- It has seen only `{data.get('dataroot')}`'s `{data.get('train')}` split; its figures hold for"
-        f" `{data.get('test')}` of the same data. To adapt it to other data, fine-tune it: {tune}.",
-    ]
-
-
-def _threads(count: int | None) -> str:
-    return "torch's default threads" if not count else f"{count} torch thread" + ("s" if count > 1 else "")
-
-
-def _value(x: float | None) -> str:
-    return "–" if x is None or not math.isfinite(x) else f"{x:.3f}"
-
-
-def model_card(model: ShippedModel, source: dict[str, Any], check: dict[str, Any]) -> str:
-    """The model card of ``model``: what it is, its data, recipe, figures, limits and how to retrain it."""
-    facts = model.facts
-    data = source.get("data", {})
-    run = RunConfig.from_dict(model.run)
-    desc = facts.get("descriptions", {})
-    preset = data.get("preset")
-    where = f"SUMO-town (preset `{preset}`, simulated by predzoo)" if preset else f"`{data.get('dataroot')}`"
-    test = facts.get("test", {})
-    lines = [
-        f"# {model.name}: the `{model.decoder}` decoder on the `{model.encoder}` encoder",
-        "",
-        f"Generated by `predzoo models ship` from the leaderboard `{source.get('leaderboard')}`; do not"
-        ' edit by hand. Load it with `predzoo.from_pretrained("' + model.name + '")` or'
-        f" `predzoo evaluate --model {model.name} --cache CACHE`.",
-        "",
-        "## What it is",
-        "",
-        f"- Encoder `{model.encoder}`: {desc.get('encoder') or 'see registry.toml'}.",
-        f"- Decoder `{model.decoder}`: {desc.get('decoder') or 'see registry.toml'}.",
-        f"- {model.parameters:,} parameters; it predicts {model.architecture.get('decoder_config', {}).get('num_modes', 'K')}"
-        " trajectories with probabilities per target, in the target agent's frame.",
-        f"- Seed {model.seed}: {model.selection}.",
-        "- It stands for the leaderboard rows " + "; ".join(f"“{r}”" for r in model.rows) + ".",
-        "",
-        "## Data",
-        "",
-        f"Trained on {where}{_synth_line(source.get('synth', {}))}, in the {data.get('dataset', DEFAULT_DATASET)}"
-        f" format (`{data.get('version')}`).",
-        "",
-        "| split | role | samples | tokens digest | scene-config digest |",
-        "|---|---|---:|---|---|",
-    ]
-    for role, label in ROLES.items():
-        s = facts.get("splits", {}).get(role, {})
-        lines.append(
-            f"| `{s.get('split', data.get(role, '?'))}` | {label} | {s.get('samples', '–')} |"
-            f" `{s.get('tokens_digest', '–')}` | `{s.get('scene_config_digest', '–')}` |"
-        )
-    lines += [
-        "",
-        "## Recipe",
-        "",
-        f"- Budget `{model.budget}`: {run.schedule_summary()}.",
-        f"- Selected epoch: {model.best_epoch} (counting from 0) of {model.epochs}, the lowest {SELECT_METRIC}"
-        f" on the model-selection split ({_value(facts.get('best_metric'))}).",
-        f"- Trained with {_threads(facts.get('threads'))}, on the CPU, by a sweep that ran on"
-        f" {', '.join(source.get('machines', [])) or 'an unrecorded machine'}.",
-        "",
-        f"## Metrics on `{test.get('split')}`",
-        "",
-        f"{test.get('samples', '?')} targets in {test.get('scenes', '?')} scenes. The row's interval is the 95 %"
-        f" interval over its {len(model.seeds)} seed{'s' if len(model.seeds) != 1 else ''} and the"
-        " scene-clustered test targets, as the"
-        " leaderboard computes it.",
-        "",
-        "| metric | this model | row mean ± 95 % | paper (real nuScenes) |",
-        "|---|---:|---:|---:|",
-    ]
-    paper = facts.get("paper", {})
-    for name, value in model.metrics.items():
-        mean, half = model.row_mean.get(name), model.row_half_width.get(name)
-        row = _value(mean) + (f" ± {half:.3f}" if half is not None and math.isfinite(half) else "")
-        lines.append(
-            f"| {name} | {_value(value)} | {row} | {_value(paper.get(name)) if name in paper else ''} |"
-        )
-    command, unset = retrain_command(model, source)
-    lines += [
-        "",
-        "## What it is not",
-        "",
-        *_limits(model, data),
-        "- It is a research baseline, not a component tested for safety.",
-        "",
-        "## Retrain it",
-        "",
-        "On the same kind of CPU, with the pinned versions of `constraints.txt`, this trains the same weights"
-        " bit for bit (the thread count is part of the recipe: it changes how sums split):",
-        "",
-        "```",
-        command,
-        "```",
-    ]
-    if unset:
-        lines += [
-            "",
-            f"It also needs run fields no flag sets: {', '.join(unset)} (see `{model.name}`'s `run`).",
-        ]
-    lines += [
-        "",
-        "## Check values",
-        "",
-        f"Its metrics on SUMO-town `{check.get('preset')}` (seed {check.get('seed')}) `{check.get('split')}`"
-        f" ({check.get('samples', '?')} targets, tokens digest `{check.get('tokens_digest', '–')}`)."
-        f" `predzoo models check {model.name}` re-scores it and compares every metric with these values at"
-        f" {check.get('tolerance', CHECK_TOLERANCE):g}; CI does so for `{check.get('model')}`:",
-        "",
-        "| metric | value |",
-        "|---|---:|",
-        *(f"| {k} | {v!r} |" for k, v in model.check_metrics.items()),
-        "",
-        f"Weights: `{model.weights}` (SHA-256 `{model.sha256}`), from the run `{facts.get('from_run')}`;"
-        f" shipped by predzoo {source.get('predzoo_version', __version__)}.",
-        "",
-    ]
-    return "\n".join(lines)

@@ -542,7 +542,8 @@ def test_rescore_scores_the_kept_checkpoints_to_the_same_metrics(full, tmp_path,
 def test_ship_writes_one_model_per_finished_row_that_loads_by_name_with_its_figures(
     full, fixture_root, caches, tmp_path
 ):
-    from predzoo.leaderboard.ship import CheckSplit, check_metrics, ship, split_facts
+    from predzoo.leaderboard.ship import ship
+    from predzoo.leaderboard.zoo_check import CheckSplit, check_metrics, split_facts
     from predzoo.pipeline import DataSource
     from predzoo.zoo import INDEX as INDEX_NAME
     from predzoo.zoo import load_shipped
@@ -584,10 +585,11 @@ def test_ship_leaves_the_zoo_as_it_was_when_a_row_fails_or_nothing_finished(
     full, fixture_root, caches, tmp_path, monkeypatch
 ):
     from predzoo.leaderboard import ship as shipping
+    from predzoo.leaderboard import zoo_check
     from predzoo.pipeline import DataSource
 
     _, _, out, _ = full
-    check = shipping.CheckSplit(DataSource(fixture_root, VERSION, *SPLITS), caches["test"], {})
+    check = zoo_check.CheckSplit(DataSource(fixture_root, VERSION, *SPLITS), caches["test"], {})
     zoo = tmp_path / "zoo"
     shipping.ship(out, zoo, check)
     before = {p.relative_to(zoo): p.read_bytes() for p in zoo.rglob("*") if p.is_file()}
@@ -615,16 +617,17 @@ def test_ship_refuses_a_user_s_staging_folder_finishes_a_cut_short_move_and_skip
     full, fixture_root, caches, tmp_path, monkeypatch
 ):
     from predzoo.leaderboard import ship as shipping
+    from predzoo.leaderboard import zoo_check
     from predzoo.pipeline import DataSource
     from predzoo.zoo import load_shipped
 
     _, _, out, _ = full
-    check = shipping.CheckSplit(DataSource(fixture_root, VERSION, *SPLITS), caches["test"], {})
+    check = zoo_check.CheckSplit(DataSource(fixture_root, VERSION, *SPLITS), caches["test"], {})
     zoo = tmp_path / "zoo"
     (zoo / ".ship").mkdir(parents=True)
     (zoo / ".ship" / "mine.txt").write_text("mine")
 
-    def never() -> shipping.CheckSplit:
+    def never() -> zoo_check.CheckSplit:
         raise AssertionError("the check split is made only after --from and --out passed their checks")
 
     with pytest.raises(PredzooError, match=r"holds a \.ship that predzoo did not write"):
