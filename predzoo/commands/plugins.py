@@ -74,21 +74,37 @@ def component_rows() -> list[dict[str, Any]]:
     return rows
 
 
-def parameter_counts(registry: str | None = None) -> dict[str, dict[str, int | str]]:
-    """``{encoder preset: {decoder preset: trainable parameters}}``; a failing build gives its error."""
+def parameter_parts(registry: str | None = None) -> dict[str, dict[str, tuple[int, int] | str]]:
+    """``{encoder preset: {decoder preset: (encoder's, decoder's trainable parameters)}}``; a failing
+    build gives its error."""
     from predzoo.errors import PredzooError
     from predzoo.registry import build_predictor, load_presets
 
     presets = load_presets(registry)
-    counts: dict[str, dict[str, int | str]] = {}
+    parts: dict[str, dict[str, tuple[int, int] | str]] = {}
     for enc in presets.encoders:
-        counts[enc] = {}
+        parts[enc] = {}
         for dec in presets.decoders:
             try:
-                counts[enc][dec] = build_predictor(enc, dec, registry=presets).num_parameters()
+                model = build_predictor(enc, dec, registry=presets)
             except (PredzooError, ValueError, TypeError) as exc:
-                counts[enc][dec] = f"error: {exc}"
-    return counts
+                parts[enc][dec] = f"error: {exc}"
+                continue
+            own = _trainable(model.encoder)
+            parts[enc][dec] = (own, model.num_parameters() - own)  # the rest: the decoder's
+    return parts
+
+
+def _trainable(module: Any) -> int:
+    return sum(p.numel() for p in module.parameters() if p.requires_grad)
+
+
+def parameter_counts(registry: str | None = None) -> dict[str, dict[str, int | str]]:
+    """``{encoder preset: {decoder preset: trainable parameters}}``; a failing build gives its error."""
+    return {
+        enc: {dec: v if isinstance(v, str) else sum(v) for dec, v in by_dec.items()}
+        for enc, by_dec in parameter_parts(registry).items()
+    }
 
 
 def preset_sample_counts(registry: str | None = None) -> dict[str, dict[str, int]]:
@@ -112,16 +128,25 @@ def run(args: argparse.Namespace) -> int:
         for dist, version in seen:
             print(f"{dist}=={version}")
         return 0
-    params = parameter_counts(args.registry) if args.params else None
+    parts = parameter_parts(args.registry) if args.params else None
     samples = preset_sample_counts(args.registry) if args.params else None
     if args.json:
+        params = (
+            None
+            if parts is None
+            else {
+                enc: {dec: v if isinstance(v, str) else sum(v) for dec, v in by_dec.items()}
+                for enc, by_dec in parts.items()
+            }
+        )
         extra = {"parameters": params, "samples": samples} if params else {}
         print(json.dumps({"components": rows, **extra}, indent=2))
         return 0
     console = Console()
     table = Table(title="predzoo plugins")
-    for column in ("Name", "Kind", "Distribution", "Version", "Module"):
+    for column in ("Name", "Kind", "Distribution", "Version"):
         table.add_column(column)
+    table.add_column("Module", overflow="fold")  # wrapped, not cut, in a narrow terminal
     for r in rows:
         kind = r["kind"].replace("_", " ")
         where = (r["distribution"] or "", r["version"] or "")
@@ -131,20 +156,55 @@ def run(args: argparse.Namespace) -> int:
             kind = kind if r["status"] == "failed" else f"{kind} (clash)"
             table.add_row(r["name"], kind, *where, escape(r["error"] or ""), style="red")
     console.print(table)
-    if params:
-        decoders = list(next(iter(params.values())))
-        ptable = Table(title="trainable parameters (encoder preset x decoder preset)")
-        ptable.add_column("encoder")
-        for dec in decoders:
-            ptable.add_column(dec, justify="right")
-        for enc, by_dec in params.items():
-            cells = [f"{v:,}" if isinstance(v, int) else f"[red]{v}[/]" for v in by_dec.values()]
-            ptable.add_row(enc, *cells)
-        if samples:
-            ptable.add_section()
-            ptable.add_row(
-                "samples (train / eval)",
-                *[f"{samples[d]['train']} / {samples[d]['eval']}" if d in samples else "–" for d in decoders],
-            )
-        console.print(ptable)
+    if parts:
+        for table in parameter_tables(parts, samples or {}):
+            console.print(table)
     return 0
+
+
+def _count_cell(values: set[int]) -> str:
+    return f"{min(values):,}" if len(values) == 1 else f"{min(values):,}–{max(values):,}"
+
+
+def parameter_tables(
+    parts: dict[str, dict[str, tuple[int, int] | str]], samples: dict[str, dict[str, int]]
+) -> list[Table]:
+    """The encoders' and the decoders' parameter counts as two narrow tables (a model has its encoder's
+    plus its decoder's), rather than an encoder x decoder grid that no terminal shows whole; a decoder whose
+    size depends on the encoder shows its range, and a combination that fails to build is listed in red."""
+    enc_counts: dict[str, set[int]] = {}
+    dec_counts: dict[str, set[int]] = {}
+    failed = []
+    for enc, by_dec in parts.items():
+        for dec, v in by_dec.items():
+            if isinstance(v, str):
+                failed.append((enc, dec, v))
+                continue
+            enc_counts.setdefault(enc, set()).add(v[0])
+            dec_counts.setdefault(dec, set()).add(v[1])
+    encoders = Table(title="encoder parameters")
+    encoders.add_column("encoder")
+    encoders.add_column("parameters", justify="right")
+    for enc, values in enc_counts.items():
+        encoders.add_row(enc, _count_cell(values))
+    decoders = Table(
+        title="decoder parameters",
+        caption="trainable; a model has its encoder's plus its decoder's (`--json`: every pair's total)",
+    )
+    decoders.add_column("decoder")
+    decoders.add_column("parameters", justify="right")
+    decoders.add_column("samples (train / eval)", justify="right")
+    for dec, values in dec_counts.items():
+        sampled = samples.get(dec)
+        decoders.add_row(
+            dec, _count_cell(values), f"{sampled['train']} / {sampled['eval']}" if sampled else "–"
+        )
+    tables = [encoders, decoders]
+    if failed:
+        broken = Table(title="combinations that fail to build")
+        for column in ("encoder", "decoder", "error"):
+            broken.add_column(column, overflow="fold")
+        for enc, dec, error in failed:
+            broken.add_row(enc, dec, escape(error), style="red")
+        tables.append(broken)
+    return tables

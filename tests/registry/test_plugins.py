@@ -401,6 +401,22 @@ def test_plugins_command_table_json_and_params(capsys, monkeypatch):
     assert main(["plugins", "--requirements"]) == 0
 
 
+def test_parameter_tables_fit_a_narrow_terminal_and_add_up(capsys, monkeypatch):
+    """Every count is printed whole at 80 columns, and an encoder's plus a decoder's is the pair's total."""
+    from predzoo.commands.plugins import parameter_counts, parameter_parts
+
+    parts, totals = parameter_parts(), parameter_counts()
+    assert all(sum(parts[e][d]) == totals[e][d] for e in totals for d in totals[e])
+    monkeypatch.setenv("COLUMNS", "80")
+    assert main(["plugins", "--params"]) == 0
+    out = capsys.readouterr().out.split("encoder parameters")[1]
+    for enc, by_dec in parts.items():
+        assert f"{next(iter(by_dec.values()))[0]:,}" in out, enc
+    for dec in DECODER_PRESETS:
+        assert f"{parts['gat2'][dec][1]:,}" in out, dec
+    assert "…" not in out and max(len(line) for line in out.splitlines()) <= 80
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(os.environ.get("PREDZOO_SKIP_PIP_TESTS") == "1", reason="PREDZOO_SKIP_PIP_TESTS=1")
 def test_example_plugin_installs_and_is_listed():
