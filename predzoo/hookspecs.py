@@ -8,8 +8,8 @@ entry-point group ``predzoo`` in their ``pyproject.toml``::
     constvel = "predzoo_constvel"
 
 predzoo's own components in ``plugins/`` are registered the same way. The registry (:mod:`predzoo.registry`)
-calls each hook once per plugin manager, the first time it is consulted, flattens the answers and stops,
-naming both plugins, when two classes share a name.
+calls each hook once per plugin manager, the first time it is consulted, and flattens the answers; a name
+registered twice is resolved as :mod:`predzoo.registry.components` describes (never last-one-wins).
 """
 
 from __future__ import annotations

@@ -11,7 +11,7 @@ was killed continues from its ``last.pt``, and failed runs are tried again.
 
 Examples::
 
-    predzoo leaderboard                                  # SUMO-town quick, budget quick, every table
+    predzoo leaderboard                                  # SUMO-town leaderboard preset, budget quick, every table
     predzoo leaderboard --tables encoder,decoder --seeds 3 --jobs 2
     predzoo leaderboard --shard 1/4 --out lb-1           # on four machines, then:
     predzoo leaderboard --merge lb-1 lb-2 lb-3 lb-4 --out leaderboard

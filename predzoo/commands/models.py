@@ -2,7 +2,7 @@
 
 ``predzoo models`` lists them, ``predzoo models card NAME`` prints one's card, ``predzoo models check``
 re-scores them on the small check split and compares with their stored values, and ``predzoo models
-ship --from LEADERBOARD`` writes a zoo from a finished leaderboard (what a release does).
+ship --from LEADERBOARD --out ZOO`` writes a zoo from a finished leaderboard (what a release does).
 """
 
 from __future__ import annotations

@@ -18,6 +18,7 @@ import hashlib
 import json
 import os
 import tempfile
+import warnings
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -271,6 +272,12 @@ def slurm_shard(env: Mapping[str, str]) -> tuple[int, int]:
         raise PredzooError(
             f"--shard auto: SLURM_ARRAY_TASK_ID={tid} is not one of the {n} tasks of the array "
             f"(min {low}, step {step}); a leaderboard's array must be one contiguous range"
+        )
+    if n == 1:  # most often one task of a larger array resubmitted alone, which would train every run
+        warnings.warn(
+            f"--shard auto in a one-task array (task {tid}) is the whole plan; to rerun shard i of an "
+            "n-task array, pass --shard i/n",
+            stacklevel=2,
         )
     return index + 1, n
 

@@ -1,7 +1,7 @@
 """Registered plugin classes by name, torchvision style: discover, look up, build.
 
 >>> list_decoders()
-['goals_lv', 'lv_only', 'mtp', 'pgp', 'traversal_only']
+['covernet', 'goals_lv', 'lv_only', 'mtp', 'mtr', 'multipath', 'pgp', 'traversal_only']
 >>> get_decoder_cls("pgp").Config().eval_samples
 1000
 >>> decoder = get_decoder("pgp", train_samples=100)

@@ -922,7 +922,8 @@ def test_shard_auto_reads_the_slurm_array_environment():
     assert [parse_shard("auto", env(t, 4, 0)) for t in range(4)] == [(1, 4), (2, 4), (3, 4), (4, 4)]
     assert [parse_shard("auto", env(t, 4, 1)) for t in range(1, 5)] == [(1, 4), (2, 4), (3, 4), (4, 4)]
     assert parse_shard("auto", env(6, 4, 0, 2)) == (4, 4)  # --array=0-6:2
-    assert parse_shard("auto", env(0, 1)) == (1, 1)
+    with pytest.warns(UserWarning, match="one-task array .task 3. is the whole plan.*--shard i/n"):
+        assert parse_shard("auto", env(3, 1, 3)) == (1, 1)  # sbatch --array=3 alone: every run
     assert parse_shard("2/3", {}) == (2, 3)
     for bad, message in (
         ({}, "not a SLURM array task"),

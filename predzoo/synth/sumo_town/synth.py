@@ -257,7 +257,7 @@ def synthesize(
 
     :param out: the dataroot folder to create; if it already holds a complete dataroot of the same
         preset and seed, it is returned at once.
-    :param preset: one of :data:`PRESETS` (``quick``, ``full``, ``tiny``).
+    :param preset: one of :data:`PRESETS` (``quick``, ``full``, ``tiny``, ``leaderboard``).
     :param seed: seeds netgenerate, randomTrips, duarouter, sumo and the choice of egos.
     :param progress: optional ``(stage, fraction)`` callback.
     :param sumo_home: the SUMO installation (default ``$SUMO_HOME``, else the eclipse-sumo wheel).
