@@ -15,7 +15,7 @@ the median milliseconds per sample.
 
 from __future__ import annotations
 
-import os
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -32,11 +32,8 @@ HEADS = ("pgp", "mtp", "multipath", "covernet", "mtr")
 
 
 @pytest.fixture(scope="module")
-def cache() -> CacheDataset:
-    path = os.environ.get("PREDZOO_BENCH_CACHE")
-    if not path:
-        pytest.skip("set PREDZOO_BENCH_CACHE to a prepared cache (e.g. SUMO-town quick val)")
-    return CacheDataset(path)
+def cache(bench_cache: Path) -> CacheDataset:
+    return CacheDataset(bench_cache)
 
 
 @pytest.fixture(scope="module")

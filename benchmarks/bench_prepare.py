@@ -43,11 +43,13 @@ def test_build_per_sample(benchmark, loaded):
         return built
 
     built = benchmark.pedantic(build_all, rounds=3, iterations=1)
+    assert built > 0
+    if benchmark.stats is None:  # --benchmark-disable: nothing was timed
+        return
     per_sample_ms = benchmark.stats.stats.median / sample_count * 1e3
     benchmark.extra_info.update(
         samples=sample_count, built=built, per_sample_ms=per_sample_ms, load_s=load_s, map_precompute_s=map_s
     )
-    assert built > 0
 
 
 def test_prepare_bytes_and_memory(benchmark, loaded, bench_dataroot, tmp_path):

@@ -8,7 +8,7 @@ Run as a script (a table per stage; ``--json`` for machine-readable output)::
 
     python benchmarks/bench_real.py --cache /tmp/spd/cache-val --samples 200 1000 --rounds 7
 
-or as pytest-benchmark tests (cache from ``PREDZOO_BENCH_CACHE``, skipped when unset)::
+or as pytest-benchmark tests (cache from ``PREDZOO_BENCH_CACHE``, else the fixture's)::
 
     PREDZOO_BENCH_CACHE=<cache> python -m pytest benchmarks/bench_real.py --benchmark-enable -q
 
@@ -350,15 +350,6 @@ def main(argv: list[str] | None = None) -> None:
 # --- pytest-benchmark entry points -----------------------------------------------------------------
 
 
-def _pytest_batch() -> Any:
-    import pytest
-
-    cache = os.environ.get("PREDZOO_BENCH_CACHE")
-    if not cache:
-        pytest.skip("set PREDZOO_BENCH_CACHE to a prepared cache (e.g. SUMO-town quick val)")
-    return load_batch(cache)
-
-
 def _case(stage: str, samples: int) -> Any:
     import pytest
 
@@ -378,9 +369,9 @@ def _parametrize() -> Any:
 
 
 @_parametrize()
-def test_real_batch(benchmark: Any, stage: str, samples: int) -> None:
+def test_real_batch(benchmark: Any, bench_cache: Path, stage: str, samples: int) -> None:
     """One step (forward, backward, Adam; or inference) on the first 32 targets; components in extra_info."""
-    batch = _pytest_batch()
+    batch = load_batch(bench_cache)
     result: dict[str, float] = {}
     checkpoint = os.environ.get("PREDZOO_BENCH_CHECKPOINT") or None
     benchmark.pedantic(
@@ -390,6 +381,7 @@ def test_real_batch(benchmark: Any, stage: str, samples: int) -> None:
         rounds=5,
         warmup_rounds=1,
     )
+    assert result["step"] > 0 and ("per_sample" in result) == (stage == "inference")
     benchmark.extra_info.update(result, nodes=batch.max_nodes, threads=torch.get_num_threads())
 
 

@@ -7,6 +7,7 @@ dataroot (or ``PREDZOO_BENCH_DATAROOT``); the figures are per sample, so the dat
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -20,11 +21,12 @@ from predzoo.data.cache import prepare
 from predzoo.data.dataset import CacheDataset, make_loader
 from predzoo.evaluation.baselines import constant_velocity
 from predzoo.evaluation.evaluate import predictions
-from predzoo.evaluation.maps import EvalMaps
 from predzoo.evaluation.metrics import MetricAccumulator
 from predzoo.registry import open_dataset
 from predzoo.run_config import RunConfig
 from predzoo.training.trainer import train
+
+pytestmark = pytest.mark.slow  # whole training runs, one of them on two processes
 
 RUN = RunConfig(pretrain_epochs=1, finetune_epochs=4, batch_size=32, train_limit=2048, val_limit=256)
 
@@ -41,7 +43,7 @@ def caches(bench_dataroot, tmp_path_factory):
     val_split = "mini_val" if split == "mini_train" else "train_val"
     prepare(open_dataset(DEFAULT_DATASET, root, version=version), split, out / "train", limit=RUN.train_limit)
     prepare(open_dataset(DEFAULT_DATASET, root, version=version), val_split, out / "val", limit=RUN.val_limit)
-    return out / "train", out / "val", root
+    return out / "train", out / "val", root, version
 
 
 def test_training_single_process(benchmark, caches, tmp_path):
@@ -56,6 +58,7 @@ def test_training_single_process(benchmark, caches, tmp_path):
     result = benchmark.pedantic(run, rounds=1, iterations=1)
     samples = min(RUN.train_limit, len(CacheDataset(caches[0], verify=False)))
     log = [json.loads(line) for line in (result.out_dir / "log.jsonl").read_text().splitlines()]
+    assert len(log) == len(rss) > 0 and all(r["train_seconds"] > 0 for r in log)  # a line per epoch
     benchmark.extra_info.update(
         samples_per_s=[samples / r["train_seconds"] for r in log],
         rss_mb_after_each_epoch=rss,
@@ -77,13 +80,15 @@ def test_training_two_processes(benchmark, caches, tmp_path):
     out = benchmark.pedantic(run, rounds=1, iterations=1)
     samples = len(CacheDataset(caches[0], verify=False))
     log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    epochs = [r["epoch"] for r in log]
+    assert 0 < len(epochs) <= 1 + 4 and len(set(epochs)) == len(epochs), "only rank 0 writes the log"
     benchmark.extra_info.update(samples_per_s=[samples / r["train_seconds"] for r in log])
 
 
 def test_evaluation_per_sample(benchmark, caches):
     model = build_model(RUN)
     dataset = CacheDataset(caches[1])
-    maps = EvalMaps(caches[2], dataset.config)
+    maps = open_dataset(DEFAULT_DATASET, caches[2], version=caches[3], scene=dataset.config).eval_maps()
     loader = make_loader(dataset, 32)
 
     def run():
@@ -92,7 +97,8 @@ def test_evaluation_per_sample(benchmark, caches):
         for batch, pred in predictions(model, loader):
             acc.update(pred, batch)
             acc.update(constant_velocity(batch), batch)
-        return time.perf_counter() - t0
+        return time.perf_counter() - t0, acc
 
-    seconds = benchmark.pedantic(run, rounds=2, iterations=1)
+    seconds, acc = benchmark.pedantic(run, rounds=2, iterations=1)
+    assert seconds > 0 and math.isfinite(acc.compute()["minADE_10"])
     benchmark.extra_info.update(ms_per_sample=seconds / len(dataset) * 1e3, samples=len(dataset))

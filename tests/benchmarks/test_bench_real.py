@@ -48,6 +48,7 @@ def test_every_stage_reports_its_step_and_parts(bench_real, val_cache, capsys):
     assert "adam" not in encoder and "kmeans" not in encoder
 
 
-def test_an_unknown_stage_is_refused(bench_real, val_cache):
-    with pytest.raises(SystemExit):
+def test_an_unknown_stage_is_refused(bench_real, val_cache, capsys):
+    with pytest.raises(SystemExit) as exc:
         bench_real.main(["--cache", str(val_cache), "--stages", "warmup"])
+    assert exc.value.code == 2 and "invalid choice: 'warmup'" in capsys.readouterr().err

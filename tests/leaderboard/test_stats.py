@@ -65,7 +65,9 @@ def test_the_paired_interval_finds_a_known_difference_and_no_difference():
     assert verdict(d, +1) == HOLDS and verdict(d, -1) == CONTRADICTED
     same = paired_interval(*synthetic(rng, 3, 0.0))
     assert same.low < 0 < same.high and verdict(same, +1) == INCONCLUSIVE
-    assert paired_interval(b, a).low == d.low  # a function of the data alone: shards merge to the same bytes
+    # a function of the data alone, not of the targets' order: shards merge to the same interval
+    flipped = paired_interval(b[:, ::-1], a[:, ::-1])
+    assert flipped.low == pytest.approx(d.low, abs=1e-12) and flipped.high == pytest.approx(d.high, abs=1e-12)
 
 
 def test_pairing_removes_the_spread_between_targets():

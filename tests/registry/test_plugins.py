@@ -423,13 +423,13 @@ def test_example_plugin_installs_and_is_listed():
     """pip-install examples/predzoo-constvel into this environment, find it, uninstall it again."""
     example = ROOT / "examples" / "predzoo-constvel"
     pip = [sys.executable, "-m", "pip"]
+    pytest.importorskip("setuptools")  # the example's build backend; offline and local, nothing else can fail
     install = subprocess.run(
         [*pip, "install", "--no-deps", "--no-build-isolation", "--no-index", "-q", "-e", str(example)],
         capture_output=True,
         text=True,
     )
-    if install.returncode != 0:
-        pytest.skip(f"offline pip install failed: {install.stderr.strip()[-300:]}")
+    assert install.returncode == 0, f"the example plugin does not install: {install.stderr.strip()[-600:]}"
     try:
         listing = subprocess.run(
             [sys.executable, "-m", "predzoo", "plugins", "--json"],

@@ -18,6 +18,7 @@ import torch
 
 from predzoo.leaderboard.plan import DataSpec, Plan
 from predzoo.leaderboard.runner import Runner
+from predzoo.run_config import RunConfig
 from predzoo.seeding import deterministic_kernels, on_deterministic_kernels
 from predzoo.training import trainer
 
@@ -66,7 +67,28 @@ def test_the_backward_of_indexing_is_bitwise_reproducible_under_load(two_threads
     assert torch.allclose(ref.double(), expected, atol=1e-4)
 
 
-def test_train_runs_with_deterministic_kernels_and_restores_the_setting():
+def test_train_itself_runs_on_deterministic_kernels(fixture_caches, tmp_path, monkeypatch):
+    """Seen from inside a real ``train`` call (where it builds its loaders), not from the decorator alone."""
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def spy(*args, **kwargs):
+        seen.append(torch.are_deterministic_algorithms_enabled())
+        raise Stop
+
+    before = torch.are_deterministic_algorithms_enabled()
+    monkeypatch.setattr(trainer, "make_loader", spy)
+    run = RunConfig(
+        encoder="gat2", decoder="pgp", pretrain_epochs=1, finetune_epochs=1, train_limit=8, val_limit=8
+    )
+    with pytest.raises(Stop):
+        trainer.train(run, *fixture_caches, tmp_path / "run")
+    assert seen == [True] and torch.are_deterministic_algorithms_enabled() == before
+
+
+def test_the_deterministic_kernels_decorator_restores_the_setting():
     seen = {}
 
     def fake(*args, **kwargs):
@@ -75,7 +97,6 @@ def test_train_runs_with_deterministic_kernels_and_restores_the_setting():
         seen["fill"] = torch.utils.deterministic.fill_uninitialized_memory
         return "done"
 
-    assert trainer.train.__wrapped__.__name__ == "train"  # train() is the decorated function
     before = torch.are_deterministic_algorithms_enabled()
     fill_before = torch.utils.deterministic.fill_uninitialized_memory
     torch.utils.deterministic.fill_uninitialized_memory = True  # torch's default

@@ -202,7 +202,7 @@ def test_cosine_schedule_anneals_over_both_stages_and_step_runs_keep_their_diges
     # the schedule is part of the digest, but step-decay runs keep the digests of before it existed
     assert run.digest() != RunConfig(pretrain_epochs=2, finetune_epochs=8, lr=1e-3).digest()
     assert RunConfig(lr_min_ratio=0.5).digest() == RunConfig().digest() == "9cbd5a86f572d5cd"
-    with pytest.raises(Exception, match="unknown lr_schedule 'linear'"):
+    with pytest.raises(PluginError, match="unknown lr_schedule 'linear'"):
         RunConfig.from_dict({"lr_schedule": "linear"})
 
 
