@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import re
 import shutil
+import tomllib
 import warnings
 from pathlib import Path
 
@@ -83,6 +84,19 @@ def test_the_shipped_seed_is_the_row_s_median_and_the_row_mean_is_its_seeds(caps
         assert m.seed == median_seed({r["seed"]: r["metrics"]["minADE_10"] for r in mine})
         mean = sum(r["metrics"]["minADE_10"] for r in mine) / len(mine)
         assert m.row_mean["minADE_10"] == pytest.approx(mean, rel=1e-12)
+
+
+def test_each_model_carries_the_paper_s_values_of_every_row_it_stands_for():
+    """A model stands for rows of several tables (Table 3's errors, Table 5's variances): its card's
+    paper column has them all, from the registry the leaderboard was planned with."""
+    tables = tomllib.loads((ROOT / ZOO.source["leaderboard"] / "registry.toml").read_text())["leaderboard"]
+    for m in ZOO.models:
+        expected: dict[str, float] = {}
+        for table in tables.values():
+            for row in table.get("rows", []):
+                if (row["encoder"], row["decoder"]) == (m.encoder, m.decoder):
+                    expected.update(row.get("paper", {}))
+        assert m.facts["paper"] == expected, m.name
 
 
 def test_a_shipped_model_loads_by_name_and_predicts(fixture_caches):

@@ -93,6 +93,8 @@ class _Candidate:
 
     result: RowResult
     rows: list[str]
+    #: the paper's values over every row it stands for (Table 3 has its errors, Table 5 its σ²speed)
+    paper: dict[str, float] = dataclasses.field(default_factory=dict)
 
 
 def finished_rows(plan: Plan, records: Sequence[Any]) -> tuple[dict[tuple[str, str], _Candidate], list[str]]:
@@ -103,9 +105,10 @@ def finished_rows(plan: Plan, records: Sequence[Any]) -> tuple[dict[tuple[str, s
     for table in plan.tables:
         for res in table_results(plan, table, records, targets):
             if not res.baseline:
-                combos.setdefault(res.row.combo, _Candidate(res, [])).rows.append(
-                    f"{table.caption}: {res.row.label}"
-                )
+                cand = combos.setdefault(res.row.combo, _Candidate(res, []))
+                cand.rows.append(f"{table.caption}: {res.row.label}")
+                for metric, value in res.row.paper.items():  # the first table that prints a value gives it
+                    cand.paper.setdefault(metric, value)
     done = {combo: c for combo, c in combos.items() if c.result.status == "done"}
     left = [
         f"{e}-{d} ({len(c.result.metrics)} of {c.result.total} seeds finished; rows: {'; '.join(c.rows)})"
@@ -328,7 +331,7 @@ def _ship_one(
                 "encoder": _description(presets.encoders, res.row.encoder),
                 "decoder": _description(presets.decoders, res.row.decoder),
             },
-            "paper": dict(res.row.paper),
+            "paper": dict(cand.paper),
             "test": {"split": plan.data.test, "samples": metrics.get("samples"), "scenes": _scenes(res)},
             "splits": _splits(run_dir),
             "threads": (read_json(run_dir / "spec.json") or {}).get("threads"),

@@ -28,11 +28,10 @@ from __future__ import annotations
 
 import importlib.resources
 import os
+import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
-
-import tomllib
 
 from predzoo.errors import PluginError, did_you_mean
 from predzoo.leaderboard_rows import LeaderboardRow, LeaderboardTable

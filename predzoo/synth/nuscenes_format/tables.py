@@ -14,7 +14,7 @@ import os
 import shutil
 import tempfile
 from collections.abc import Sequence
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -296,7 +296,7 @@ def _log_and_scene(
     scene: SceneRecord, ts: np.ndarray, samples: list[str], log_tok: str, tables: dict[str, list]
 ) -> None:
     name = scene.name
-    date = datetime.fromtimestamp(int(ts[0]) / 1e6, tz=timezone.utc).strftime("%Y-%m-%d")
+    date = datetime.fromtimestamp(int(ts[0]) / 1e6, tz=UTC).strftime("%Y-%m-%d")
     tables["log"].append(
         {
             "token": log_tok,
