@@ -50,7 +50,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "leaderboard",
         help="train and score every registered combination; write the paper's Tables 2–5",
-        description=__doc__,
+        description=(__doc__ or "").replace("``", "").replace("::\n", ":\n"),  # the docstring, as plain text
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     _add_sweep_flags(p)

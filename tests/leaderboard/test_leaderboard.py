@@ -875,7 +875,8 @@ def test_cli_errors_and_dry_run(env, fixture_root, registry, tmp_path, capsys):
     assert "not a predzoo leaderboard output" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["leaderboard", "--help"])
-    assert "--budget paper" in capsys.readouterr().out
+    helped = capsys.readouterr().out
+    assert "--budget paper" in helped and "``" not in helped  # the docstring as plain text
 
 
 def test_cli_rejects_a_bad_executor_address_shard_or_seed_count_before_any_work(
