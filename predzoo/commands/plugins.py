@@ -101,9 +101,12 @@ def _trainable(module: Any) -> int:
 
 def parameter_counts(registry: str | None = None) -> dict[str, dict[str, int | str]]:
     """``{encoder preset: {decoder preset: trainable parameters}}``; a failing build gives its error."""
+    return _totals(parameter_parts(registry))
+
+
+def _totals(parts: dict[str, dict[str, tuple[int, int] | str]]) -> dict[str, dict[str, int | str]]:
     return {
-        enc: {dec: v if isinstance(v, str) else sum(v) for dec, v in by_dec.items()}
-        for enc, by_dec in parameter_parts(registry).items()
+        enc: {dec: v if isinstance(v, str) else sum(v) for dec, v in by.items()} for enc, by in parts.items()
     }
 
 
@@ -131,14 +134,7 @@ def run(args: argparse.Namespace) -> int:
     parts = parameter_parts(args.registry) if args.params else None
     samples = preset_sample_counts(args.registry) if args.params else None
     if args.json:
-        params = (
-            None
-            if parts is None
-            else {
-                enc: {dec: v if isinstance(v, str) else sum(v) for dec, v in by_dec.items()}
-                for enc, by_dec in parts.items()
-            }
-        )
+        params = None if parts is None else _totals(parts)
         extra = {"parameters": params, "samples": samples} if params else {}
         print(json.dumps({"components": rows, **extra}, indent=2))
         return 0
